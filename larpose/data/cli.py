@@ -1,0 +1,71 @@
+"""`larpose data synth|index`: render the offline benchmark, index a 7Scenes-layout folder."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _resolution(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}") from None
+    return width, height
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    data = subparsers.add_parser("data", help="render or index datasets")
+    sub = data.add_subparsers(dest="data_command", required=True, metavar="STEP")
+
+    synth = sub.add_parser(
+        "synth",
+        help="render the offline multi-scene retail benchmark in 7Scenes layout",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    synth.add_argument("--out", type=Path, required=True, help="dataset folder to write")
+    synth.add_argument("--scenes", nargs="+", default=None, help="scene names (default: all)")
+    synth.add_argument("--sequences", type=int, nargs=2, default=(4, 2), metavar=("TRAIN", "TEST"),
+                       help="train and test sequences per scene")
+    synth.add_argument("--frames", type=int, default=250, help="frames per sequence")
+    synth.add_argument("--resolution", type=_resolution, default=(320, 240), help="WIDTHxHEIGHT")
+    synth.add_argument("--seed", type=int, default=0, help="trajectory seed (scenes are fixed by definition)")
+    synth.add_argument("--splits", choices=("train", "test", "both"), default="both",
+                       help="which splits to render; --splits test --seed N makes held-out data")
+    synth.add_argument("--overwrite", action="store_true", help="replace an existing folder")
+    synth.set_defaults(handler=_synth)
+
+    index = sub.add_parser(
+        "index",
+        help="write the reference CSV labels and the scene list of a 7Scenes-layout folder",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    index.add_argument("dataset_dir", type=Path, help="folder with SCENE/seq-XX/ and split files")
+    index.add_argument("--overwrite", action="store_true", help="rewrite existing label files")
+    index.set_defaults(handler=_index)
+
+
+def _synth(args: argparse.Namespace) -> int:
+    from larpose.synth.render import SynthConfig, main
+
+    config = SynthConfig(
+        scenes=tuple(args.scenes) if args.scenes else None,
+        train_sequences=args.sequences[0],
+        test_sequences=args.sequences[1],
+        frames_per_sequence=args.frames,
+        width=args.resolution[0],
+        height=args.resolution[1],
+        seed=args.seed,
+        splits=args.splits,
+    )
+    out = main(config, out_dir=args.out, overwrite=args.overwrite)
+    print(out)
+    return 0
+
+
+def _index(args: argparse.Namespace) -> int:
+    from larpose.data.index import main
+
+    out = main(args.dataset_dir, overwrite=args.overwrite)
+    print(out)
+    return 0

@@ -1,0 +1,1 @@
+"""The offline retail benchmark: textured indoor scenes ray-cast into 7Scenes layout."""
