@@ -48,6 +48,6 @@ def test_mean_of_medians_is_over_scenes_not_frames():
 
 
 def test_cdf_counts_infinite_errors_in_the_denominator():
-    x, y = metrics.cdf(np.array([0.1, 0.2, np.inf, np.inf]), upper=0.3, points=4)
+    x, y = metrics.cdf(np.array([0.05, 0.15, np.inf, np.inf]), upper=0.3, points=4)
     np.testing.assert_allclose(x, [0.0, 0.1, 0.2, 0.3])
     np.testing.assert_allclose(y, [0.0, 0.25, 0.5, 0.5])
