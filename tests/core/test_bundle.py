@@ -1,0 +1,164 @@
+"""Bundle manifest: validation, file and checksum checks, atomic writing (no ONNX needed)."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from larpose.bundle import (
+    MANIFEST_NAME,
+    POSE_CONVENTION,
+    BundleManifest,
+    Preprocess,
+    Sample,
+    TensorSpec,
+    bundle_id_for,
+    graph_spec,
+    load_manifest,
+    sha256_file,
+    write_bundle,
+)
+from larpose.errors import BundleError, ChecksumMismatch
+
+
+def _build(tmp: Path, payload: bytes = b"apr-graph") -> BundleManifest:
+    (tmp / "apr.onnx").write_bytes(payload)
+    (tmp / "refine_step.onnx").write_bytes(b"refine-graph")
+    (tmp / "weights.bin").write_bytes(b"\x00" * 10)
+    (tmp / "samples").mkdir()
+    (tmp / "samples" / "a-000.png").write_bytes(b"png")
+    image = TensorSpec(name="image", dtype="float32", shape=["batch", 3, 8, 8])
+    graphs = {
+        "apr": graph_spec(tmp, "apr.onnx", [image], [TensorSpec(name="scene_logp", dtype="float32", shape=["batch", 2])],
+                          data_files=["weights.bin"]),
+        "refine_step": graph_spec(tmp, "refine_step.onnx", [TensorSpec(name="scene", dtype="int64", shape=["batch"])],
+                                  [TensorSpec(name="pose", dtype="float32", shape=["batch", 7])]),
+    }
+    return BundleManifest(
+        bundle_id=bundle_id_for(graphs),
+        created_utc="2026-01-01T00:00:00Z",
+        scenes=["a", "b"],
+        visual_encoder="shared",
+        preprocess=Preprocess(resize_shorter=10, crop_size=8, mean=(0.5, 0.5, 0.5), std=(0.25, 0.25, 0.25)),
+        graphs=graphs,
+        opset=18,
+        default_iterations=2,
+        max_iterations=8,
+        pose_convention=POSE_CONVENTION,
+        training={"apr": {"layers": 1}},
+        dataset={"name": "tiny", "hash": "abc"},
+        versions={"larpose": "0.1.0"},
+        samples=[Sample(file="samples/a-000.png", scene="a", t=(1.0, 2.0, 3.0), q=(1.0, 0.0, 0.0, 0.0))],
+    )
+
+
+@pytest.fixture
+def bundle(tmp_path: Path) -> Path:
+    return write_bundle(tmp_path / "bundle", _build)
+
+
+def test_round_trip(bundle: Path):
+    manifest = load_manifest(bundle)
+    assert manifest.scenes == ["a", "b"]
+    assert manifest.scene_id("b") == 1
+    assert manifest.graphs["apr"].sha256 == sha256_file(bundle / "apr.onnx")
+    assert manifest.graphs["apr"].data_files[0].file == "weights.bin"
+    assert manifest.graphs["refine_step"].inputs[0].shape == ["batch"]
+    assert manifest.preprocess.mean == (0.5, 0.5, 0.5)
+    assert manifest.files() == ["apr.onnx", "weights.bin", "refine_step.onnx", "samples/a-000.png"]
+    assert sorted(p.name for p in bundle.parent.iterdir()) == ["bundle"]  # no temporary left
+
+
+def test_sha256_file_known_digest(tmp_path: Path):
+    (tmp_path / "f").write_bytes(b"abc")
+    assert sha256_file(tmp_path / "f", chunk_bytes=2) == (
+        "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+    )
+
+
+def test_bundle_id_depends_on_graph_digests(tmp_path: Path):
+    (tmp_path / "x").mkdir()
+    (tmp_path / "y").mkdir()
+    one = _build(tmp_path / "x")
+    two = _build(tmp_path / "y", payload=b"other")
+    assert one.bundle_id.startswith("larpose-") and len(one.bundle_id) == len("larpose-") + 12
+    assert one.bundle_id != two.bundle_id
+    assert bundle_id_for(one.graphs) == one.bundle_id
+
+
+def test_rejects_missing_folder(tmp_path: Path):
+    with pytest.raises(BundleError, match="does not exist") as info:
+        load_manifest(tmp_path / "nope")
+    assert info.value.path == tmp_path / "nope"
+
+
+def test_rejects_missing_manifest(tmp_path: Path):
+    with pytest.raises(BundleError, match="missing") as info:
+        load_manifest(tmp_path)
+    assert info.value.path == tmp_path / MANIFEST_NAME
+
+
+def test_rejects_invalid_json(bundle: Path):
+    (bundle / MANIFEST_NAME).write_text('{"schema_version": 1,\n  oops}')
+    with pytest.raises(BundleError, match="invalid JSON at line 2") as info:
+        load_manifest(bundle)
+    assert info.value.path == bundle / MANIFEST_NAME
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda m: m.update(unexpected=1), "unexpected: Extra inputs are not permitted"),
+        (lambda m: m.update(schema_version=2), "schema_version 2 is not supported"),
+        (lambda m: m.update(visual_encoder="paper"), "needs graphs"),
+        (lambda m: m.update(default_iterations=9), "default_iterations 9 > max_iterations 8"),
+        (lambda m: m.update(scenes=["a", "a"]), "scene names repeat"),
+        (lambda m: m["samples"][0].update(scene="zzz"), "unknown scene 'zzz'"),
+        (lambda m: m["graphs"]["apr"].update(file="../apr.onnx"), "not a plain relative path"),
+        (lambda m: m["graphs"]["apr"].update(sha256="XYZ"), "not a lowercase hex sha256"),
+        (lambda m: m["preprocess"].update(crop_size=11), "crop_size 11 exceeds resize_shorter 10"),
+    ],
+)
+def test_rejects_invalid_manifest(bundle: Path, edit, message):
+    raw = json.loads((bundle / MANIFEST_NAME).read_text())
+    edit(raw)
+    (bundle / MANIFEST_NAME).write_text(json.dumps(raw))
+    with pytest.raises(BundleError, match="invalid manifest") as info:
+        load_manifest(bundle, verify=False)
+    assert message in str(info.value)
+    assert info.value.path == bundle / MANIFEST_NAME
+
+
+@pytest.mark.parametrize("file", ["refine_step.onnx", "weights.bin", "samples/a-000.png"])
+def test_rejects_missing_listed_file(bundle: Path, file: str):
+    (bundle / file).unlink()
+    with pytest.raises(BundleError, match="listed in manifest.json but missing") as info:
+        load_manifest(bundle, verify=False)
+    assert info.value.path == bundle / file
+
+
+@pytest.mark.parametrize("file", ["apr.onnx", "weights.bin"])
+def test_rejects_checksum_mismatch(bundle: Path, file: str):
+    with open(bundle / file, "ab") as f:
+        f.write(b"!")
+    load_manifest(bundle, verify=False)  # structure is still fine
+    with pytest.raises(ChecksumMismatch) as info:
+        load_manifest(bundle)
+    assert info.value.path == bundle / file
+    assert sha256_file(bundle / file) in str(info.value)
+
+
+def test_write_bundle_failure_keeps_existing(bundle: Path):
+    before = (bundle / MANIFEST_NAME).read_bytes()
+
+    def broken(tmp: Path) -> BundleManifest:
+        manifest = _build(tmp)
+        (tmp / "apr.onnx").write_bytes(b"changed after hashing")
+        return manifest
+
+    with pytest.raises(ChecksumMismatch):
+        write_bundle(bundle, broken, overwrite=True)
+    assert (bundle / MANIFEST_NAME).read_bytes() == before
+    assert sorted(p.name for p in bundle.parent.iterdir()) == ["bundle"]
+    with pytest.raises(FileExistsError):
+        write_bundle(bundle, _build)
