@@ -67,7 +67,7 @@ class LabelTable:
         if bad_split.any():
             raise ValueError(f"row {int(np.argmax(bad_split))}: split must be one of {SPLITS}")
         object.__setattr__(self, "t", t)
-        object.__setattr__(self, "q", normalize_quat(q) if n else q)
+        object.__setattr__(self, "q", _unit_quat(q) if n else q)
         if self.source is not None:
             object.__setattr__(self, "source", Path(self.source))
         if self.source_lines is not None:
@@ -165,6 +165,10 @@ class LabelTable:
 
     def write(self, path: str | Path) -> Path:
         """Write the CSV atomically (header + one row per image); returns the path."""
+        return atomic_write_text(path, self.to_csv())
+
+    def to_csv(self) -> str:
+        """The CSV text: header, then one row per image, floats as repr."""
         out = io.StringIO()
         writer = csv.writer(out, lineterminator="\n")
         writer.writerow(COLUMNS)
@@ -174,21 +178,14 @@ class LabelTable:
                 + [repr(float(v)) for v in self.t[i]]
                 + [repr(float(v)) for v in self.q[i]]
             )
-        return atomic_write_text(path, out.getvalue())
+        return out.getvalue()
 
 
-def concat(tables: list[LabelTable]) -> LabelTable:
-    """Rows of several tables one after another (their source files are dropped)."""
-    if not tables:
-        raise ValueError("concat needs at least one table")
-    return LabelTable(
-        scene=np.concatenate([t.scene for t in tables]),
-        split=np.concatenate([t.split for t in tables]),
-        seq=np.concatenate([t.seq for t in tables]),
-        img_path=np.concatenate([t.img_path for t in tables]),
-        t=np.concatenate([t.t for t in tables]),
-        q=np.concatenate([t.q for t in tables]),
-    )
+def _unit_quat(q: np.ndarray) -> np.ndarray:
+    """normalize_quat, but rows already unit to within 1e-15 keep their bits (only w >= 0 is
+    enforced), so read -> write -> read -> write reaches a fixed point after one pass."""
+    unit = np.abs(np.linalg.norm(q, axis=-1, keepdims=True) - 1) <= 1e-15
+    return np.where(unit, np.where(q[:, :1] < 0, -q, q), normalize_quat(q))
 
 
 def _parse_float(path: Path, line: int, name: str, value: str) -> float:

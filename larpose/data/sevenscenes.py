@@ -120,6 +120,16 @@ def write_split_file(path: str | Path, sequences: list[int]) -> Path:
     return atomic_write_text(path, "".join(f"sequence{s}\n" for s in sequences))
 
 
+def check_splits_disjoint(scene_dir: str | Path) -> None:
+    """DatasetFormatError (naming TestSplit.txt and the line) if a sequence is in both splits."""
+    scene_dir = Path(scene_dir)
+    train = {sequence for sequence, _ in _read_split_lines(scene_dir / SPLIT_FILES["train"])}
+    test_path = scene_dir / SPLIT_FILES["test"]
+    for sequence, line in _read_split_lines(test_path):
+        if sequence in train:
+            raise DatasetFormatError(test_path, f"sequence {sequence} is also in {SPLIT_FILES['train']}", line=line)
+
+
 def read_depth_png(path: str | Path, depth_unit_m: float = 0.001) -> np.ndarray:
     """(H, W) float32 depth in metres of a uint16 depth PNG; 0 where invalid (raw 0 or 65535)."""
     path = Path(path)

@@ -46,7 +46,7 @@ def test_labels_round_trip_keeps_every_float(tmp_path, rng):
     for name in ("scene", "split", "seq", "img_path"):
         np.testing.assert_array_equal(getattr(back, name), getattr(table, name))
     np.testing.assert_array_equal(back.t, table.t)
-    np.testing.assert_allclose(back.q, table.q, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(back.q, table.q)
     np.testing.assert_array_equal(back.source_lines, [2, 3, 4, 5, 6])
 
 
