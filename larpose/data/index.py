@@ -53,7 +53,10 @@ def main(dataset_dir: str | Path, overwrite: bool = False) -> Path:
     if not all_frames:
         raise DatasetFormatError(dataset_dir, "no frames: every split file is empty")
     intrinsics_path = dataset_dir / INTRINSICS_FILE
-    intrinsics = Intrinsics.read(intrinsics_path) if intrinsics_path.is_file() else _default_intrinsics(dataset_dir, all_frames[0])
+    if intrinsics_path.is_file():
+        intrinsics = Intrinsics.read(intrinsics_path)
+    else:
+        intrinsics = _default_intrinsics(dataset_dir, all_frames[0])
 
     poses: dict[Path, tuple[np.ndarray, np.ndarray]] = {}
     for frame in tqdm(all_frames, desc=f"indexing {dataset_dir.name}", unit="frame"):
@@ -97,16 +100,19 @@ def _scene_list(dataset_dir: Path) -> SceneList:
     path = dataset_dir / SCENES_FILE
     if not path.is_file():
         if not found:
-            raise DatasetFormatError(dataset_dir, "no scene folders (sub-folders with TrainSplit.txt/TestSplit.txt)")
+            raise DatasetFormatError(dataset_dir, "no scene folders (sub-folders with TrainSplit.txt or TestSplit.txt)")
         return SceneList(tuple(found))
     scene_list = SceneList.read(path)
     unlisted = sorted(set(found) - set(scene_list.names))
     if unlisted:
-        raise DatasetFormatError(path, f"unknown scene folders {unlisted}: not in the scene list {list(scene_list.names)}")
+        raise DatasetFormatError(
+            path, f"unknown scene folders {unlisted}: not in the scene list {list(scene_list.names)}"
+        )
     for name in scene_list.names:
         for split_file in SPLIT_FILES.values():
-            if not (dataset_dir / name / split_file).is_file():
-                raise DatasetFormatError(dataset_dir / name / split_file, f"split file of listed scene {name!r} is missing")
+            split_path = dataset_dir / name / split_file
+            if not split_path.is_file():
+                raise DatasetFormatError(split_path, f"split file of listed scene {name!r} is missing")
     return scene_list
 
 
@@ -156,4 +162,6 @@ def _labels_match(labels_dir: Path, tables: dict[str, LabelTable]) -> bool:
     on_disk = sorted(p.name for p in labels_dir.iterdir())
     if on_disk != sorted(f"{split}.csv" for split in tables):
         return False
-    return all((labels_dir / f"{split}.csv").read_text(encoding="utf-8") == table.to_csv() for split, table in tables.items())
+    return all(
+        (labels_dir / f"{split}.csv").read_text(encoding="utf-8") == table.to_csv() for split, table in tables.items()
+    )

@@ -240,7 +240,9 @@ def _read_split_lines(path: Path) -> list[tuple[int, int]]:
             raise DatasetFormatError(path, f"expected 'sequenceN', got {text!r}", line=line)
         sequence = int(match.group(1))
         if sequence in seen:
-            raise DatasetFormatError(path, f"sequence {sequence} is listed again (first on line {seen[sequence]})", line=line)
+            raise DatasetFormatError(
+                path, f"sequence {sequence} is listed again (first on line {seen[sequence]})", line=line
+            )
         seen[sequence] = line
         out.append((sequence, line))
     return out
