@@ -1,0 +1,157 @@
+"""PAE-based relative pose regressor (the paper's RPR, reference ``VTRPR``) and its refinement step.
+
+Tokens (B, 6, d): [t_x, t_q, z_x_img, z_q_img, z_x_pae, z_q_pae], where t_x, t_q are learned tokens, z_*_img
+the query image's latents (MS-Transformer decoder outputs of the scene) and z_*_pae the PAE latents of a pose
+(the APR estimate at inference, a reference frame's ground truth in training). A Transformer encoder runs once;
+its outputs at t_x and t_q go through LayerNorm and MLP heads d->1024 GELU->3 / ->4, giving the relative pose
+FROM the query camera TO the encoded pose: t_rel = t_pose - t_query (world frame, metres),
+R_rel = R_query^T R_pose, q_rel raw (not normalised).
+
+``refine_step`` inverts that relative pose and applies it onto the encoded pose, giving the query pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import nn
+
+from models import pose_torch
+from models.layers import PoseRegressor, TransformerEncoder
+from models.ms_transformer import MSTransformer, MSTransformerConfig
+from models.pose_autoencoder import PAEConfig, PoseAutoEncoder
+
+
+@dataclass(frozen=True)
+class PAERPRConfig:
+    """RPR settings. Defaults follow the reference ``VTRPR`` (2 layers, 4 heads, FFN 2048, GELU, dropout 0.1).
+
+    - ``visual_encoder``: ``"paper"`` = the RPR owns an MS-Transformer initialised from the APR and fine-tuned
+      jointly (the reference); ``"shared"`` = the frozen APR's own latents are used, so one image pass serves the
+      initial estimate and every refinement step (the RPR holds no visual encoder; latents come from outside).
+    - ``norm_first=False``: post-norm, as the reference's stock ``nn.TransformerEncoderLayer``. (The paper's text
+      says pre-norm; the code that produced its numbers is post-norm.)
+    - ``num_layers``: the paper ablates 2/4/6/8 and picks 2.
+    - ``token_type_embedding`` (not in the reference, default on): a learned vector added to each of the four
+      latent tokens (image x, image q, PAE x, PAE q). Without it the encoder is permutation-invariant and can tell
+      image from PAE latents only by their content, while the relative translation is antisymmetric in them.
+    - The encoder runs once per forward (the reference runs it twice, once per output token, with different
+      dropout masks in training). The reference's two LayerNorms (encoder norm, then ``ln``) are kept.
+    - Init as the reference: kaiming-normal weights on the RPR's own Linear layers (attention output and heads
+      included; q/k/v projections keep Xavier), zero learned tokens.
+    """
+
+    d_model: int = 256
+    nhead: int = 4
+    num_layers: int = 2
+    dim_feedforward: int = 2048
+    dropout: float = 0.1
+    visual_encoder: Literal["shared", "paper"] = "shared"
+    norm_first: bool = False
+    token_type_embedding: bool = True
+
+    def __post_init__(self) -> None:
+        if self.visual_encoder not in ("shared", "paper"):
+            raise ValueError(f"visual_encoder must be 'shared' or 'paper', got {self.visual_encoder!r}")
+
+
+class PAERPR(nn.Module):
+    """PAE-based RPR. ``pae``: the pretrained multi-scene PAE (a submodule, trainable unless the caller freezes it);
+    ``visual_encoder``: an MS-Transformer (required in "paper" mode, absent in "shared" mode)."""
+
+    def __init__(self, config: PAERPRConfig, pae: PoseAutoEncoder, visual_encoder: MSTransformer | None = None):
+        super().__init__()
+        if (config.visual_encoder == "paper") != (visual_encoder is not None):
+            raise ValueError(
+                f"visual_encoder={config.visual_encoder!r} needs "
+                + ("an MSTransformer" if config.visual_encoder == "paper" else "no visual encoder module")
+            )
+        if pae.config.d_model != config.d_model:
+            raise ValueError(f"PAE latents are {pae.config.d_model}-d, the RPR expects {config.d_model}")
+        self.config = config
+        c = config
+        self.encoder = TransformerEncoder(
+            c.d_model, c.nhead, c.num_layers, c.dim_feedforward, c.dropout, norm_first=c.norm_first, final_norm=True
+        )
+        self.ln = nn.LayerNorm(c.d_model)
+        self.rel_x_token = nn.Parameter(torch.zeros(1, c.d_model))
+        self.rel_q_token = nn.Parameter(torch.zeros(1, c.d_model))
+        self.token_type = nn.Parameter(torch.randn(4, c.d_model) * 0.02) if c.token_type_embedding else None
+        self.rel_regressor_x = PoseRegressor(c.d_model, 3)
+        self.rel_regressor_q = PoseRegressor(c.d_model, 4)
+        for name, m in self.named_modules():
+            # The reference's stock attention keeps Xavier on its packed q/k/v projection.
+            if isinstance(m, nn.Linear) and not name.endswith(("q_proj", "k_proj", "v_proj")):
+                nn.init.kaiming_normal_(m.weight)
+        self.pae = pae
+        self.visual_encoder = visual_encoder
+
+    @classmethod
+    def build(
+        cls, config: PAERPRConfig, pae_config: PAEConfig, apr_config: MSTransformerConfig | None = None
+    ) -> PAERPR:
+        """Fresh submodules from configs (to load a checkpoint into); ``apr_config`` only in "paper" mode."""
+        visual_encoder = None
+        if config.visual_encoder == "paper":
+            if apr_config is None:
+                raise ValueError("visual_encoder='paper' needs apr_config")
+            visual_encoder = MSTransformer(apr_config)
+        return cls(config, PoseAutoEncoder(pae_config), visual_encoder)
+
+    def encode_image(self, img_b3hw: torch.Tensor, scene_b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Query image latents (B, d) x2 of scene ``scene_b`` from the RPR's own MS-Transformer ("paper" mode)."""
+        if self.visual_encoder is None:
+            raise RuntimeError("visual_encoder='shared': take the image latents from the APR (latent_*_all)")
+        out = self.visual_encoder(img_b3hw, scene_b)
+        return out.latent_x, out.latent_q
+
+    def relative(
+        self, z_x_img: torch.Tensor, z_q_img: torch.Tensor, pose_b7: torch.Tensor, scene_b: torch.Tensor
+    ) -> torch.Tensor:
+        """Relative pose (B, 7) from the query camera to ``pose_b7``; q raw. scene_b: (B,) int64."""
+        z_x_pae, z_q_pae = self.pae(pose_b7, scene_b)
+        latents_b4d = torch.stack([z_x_img, z_q_img, z_x_pae, z_q_pae], dim=1)
+        if self.token_type is not None:
+            latents_b4d = latents_b4d + self.token_type
+        b = latents_b4d.shape[0]
+        tokens_b2d = torch.cat([self.rel_x_token, self.rel_q_token], dim=0)[None].expand(b, -1, -1)
+        out_b6d = self.ln(self.encoder(torch.cat([tokens_b2d, latents_b4d], dim=1)))
+        return torch.cat([self.rel_regressor_x(out_b6d[:, 0]), self.rel_regressor_q(out_b6d[:, 1])], dim=-1)
+
+    def refine_step_with_relative(
+        self, z_x_img: torch.Tensor, z_q_img: torch.Tensor, pose_b7: torch.Tensor, scene_b: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(refined pose (B, 7) with unit q, w >= 0; raw relative pose (B, 7) query -> input pose).
+
+        The input q is normalised before encoding (the reference does so between iterations).
+        """
+        t_b3, q_b4 = pose_torch.split_pose(pose_b7)
+        pose_b7 = pose_torch.join_pose(t_b3, pose_torch.normalize_quat(q_b4))
+        rel_b7 = self.relative(z_x_img, z_q_img, pose_b7, scene_b)
+        t_inv, q_inv = pose_torch.invert_relative_pose(*pose_torch.split_pose(rel_b7))
+        t_new, q_new = pose_torch.apply_relative_pose(*pose_torch.split_pose(pose_b7), t_inv, q_inv)
+        return pose_torch.join_pose(t_new, q_new), rel_b7
+
+    def refine_step(
+        self, z_x_img: torch.Tensor, z_q_img: torch.Tensor, pose_b7: torch.Tensor, scene_b: torch.Tensor
+    ) -> torch.Tensor:
+        """One refinement: the query pose (B, 7), unit q w >= 0, from the image latents and a pose estimate."""
+        return self.refine_step_with_relative(z_x_img, z_q_img, pose_b7, scene_b)[0]
+
+    def forward(
+        self,
+        pose_b7: torch.Tensor,
+        scene_b: torch.Tensor,
+        *,
+        img_b3hw: torch.Tensor | None = None,
+        latents: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """Training forward: relative pose (B, 7) query -> ``pose_b7`` from the query image ("paper" mode,
+        ``img_b3hw``) or from given image latents (``latents=(z_x_img, z_q_img)``, either mode)."""
+        if (img_b3hw is None) == (latents is None):
+            raise ValueError("give exactly one of img_b3hw or latents")
+        if latents is None:
+            latents = self.encode_image(img_b3hw, scene_b)
+        return self.relative(latents[0], latents[1], pose_b7, scene_b)

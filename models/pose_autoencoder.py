@@ -1,0 +1,82 @@
+"""Multi-scene camera pose auto-encoder (PAE, Shavit & Keller, ECCV 2022): pose + scene -> APR-like latents.
+
+The pose position t (3) and quaternion q (4, raw, not normalised) and the scene index (as a float scalar) are each
+NeRF-encoded [v, sin(f v), cos(f v) for f in 1, 2, 4, ..., 2^(L-1)] (no pi factor). The encoded scene is
+concatenated to both branches: x: 39 + 13 = 52 -> 64 -> 128 -> 256 -> d; q: 52 + 13 = 65 -> ... -> d (L = 6),
+ReLU between layers, none after the last. The latents imitate the MS-Transformer's selected-scene decoder
+outputs and decode through the APR's own heads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class PAEConfig:
+    """PAE settings. Same as the reference ``MultiSCenePoseEncoder`` (PAE repo): 6 frequencies 2^0..2^5 without
+    pi, input included, MLP widths 64-128-256, Xavier-uniform weights and PyTorch-default biases."""
+
+    num_scenes: int
+    d_model: int = 256
+    num_freqs: int = 6
+    include_input: bool = True
+    hidden_dims: tuple[int, ...] = (64, 128, 256)
+
+    def __post_init__(self) -> None:
+        # asdict() turns the tuple into a list in JSON round trips; keep the frozen value hashable.
+        object.__setattr__(self, "hidden_dims", tuple(self.hidden_dims))
+
+
+def positional_encoding(v: torch.Tensor, num_freqs: int, include_input: bool = True) -> torch.Tensor:
+    """NeRF encoding without pi: (..., n) -> (..., n*(include_input + 2*num_freqs)).
+
+    Order: [v, sin(1 v), cos(1 v), sin(2 v), cos(2 v), ...], each sin/cos on the whole vector.
+    """
+    parts = [v] if include_input else []
+    for i in range(num_freqs):
+        freq = float(2**i)
+        parts += [torch.sin(freq * v), torch.cos(freq * v)]
+    return torch.cat(parts, dim=-1)
+
+
+def encoded_dim(n: int, num_freqs: int, include_input: bool) -> int:
+    """Width of ``positional_encoding`` of an n-vector."""
+    return n * (int(include_input) + 2 * num_freqs)
+
+
+def _mlp(in_dim: int, hidden_dims: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for width in hidden_dims:
+        layers += [nn.Linear(in_dim, width), nn.ReLU()]
+        in_dim = width
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+class PoseAutoEncoder(nn.Module):
+    """forward(pose (B, 7), scene (B,) int64 or float) -> (z_x (B, d), z_q (B, d))."""
+
+    def __init__(self, config: PAEConfig):
+        super().__init__()
+        self.config = config
+        c = config
+        scene_dim = encoded_dim(1, c.num_freqs, c.include_input)
+        self.x_encoder = _mlp(encoded_dim(3, c.num_freqs, c.include_input) + scene_dim, c.hidden_dims, c.d_model)
+        self.q_encoder = _mlp(encoded_dim(4, c.num_freqs, c.include_input) + scene_dim, c.hidden_dims, c.d_model)
+        for p in self.parameters():
+            if p.dim() > 1:
+                nn.init.xavier_uniform_(p)
+
+    def forward(self, pose_b7: torch.Tensor, scene_b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        c = self.config
+        scene_b1 = scene_b.to(pose_b7.dtype).reshape(-1, 1)
+        enc_s = positional_encoding(scene_b1, c.num_freqs, c.include_input)
+        enc_x = positional_encoding(pose_b7[:, :3], c.num_freqs, c.include_input)
+        enc_q = positional_encoding(pose_b7[:, 3:], c.num_freqs, c.include_input)
+        z_x = self.x_encoder(torch.cat([enc_x, enc_s], dim=-1))
+        z_q = self.q_encoder(torch.cat([enc_q, enc_s], dim=-1))
+        return z_x, z_q

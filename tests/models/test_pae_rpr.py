@@ -1,0 +1,116 @@
+"""PAE-based RPR: token layout, modes, and refine_step's inverse-and-apply of the relative pose."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from larpose import pose as np_pose  # noqa: E402
+from models import pose_torch  # noqa: E402
+from models.ms_transformer import MSTransformer  # noqa: E402
+from models.pae_rpr import PAERPR, PAERPRConfig  # noqa: E402
+from models.pose_autoencoder import PAEConfig, PoseAutoEncoder  # noqa: E402
+from tests.models.conftest import NUM_SCENES  # noqa: E402
+
+
+def _rpr(**overrides) -> PAERPR:
+    torch.manual_seed(0)
+    return PAERPR(dataclasses.replace(PAERPRConfig(), **overrides), PoseAutoEncoder(PAEConfig(NUM_SCENES))).eval()
+
+
+def _inputs(b=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    z_x, z_q = torch.randn(b, 256, generator=g), torch.randn(b, 256, generator=g)
+    q = pose_torch.normalize_quat(torch.randn(b, 4, generator=g))
+    pose = torch.cat([torch.randn(b, 3, generator=g), q], dim=1)
+    return z_x, z_q, pose, torch.arange(b) % NUM_SCENES
+
+
+def test_relative_shape_and_single_encoder_pass():
+    rpr = _rpr()
+    calls = []
+    rpr.encoder.register_forward_hook(lambda module, args, out: calls.append(args[0].shape) and None)
+    with torch.no_grad():
+        rel = rpr.relative(*_inputs())
+    assert rel.shape == (3, 7)
+    assert calls == [(3, 6, 256)]
+
+
+def test_config_defaults_follow_the_reference():
+    c = PAERPRConfig()
+    assert (c.d_model, c.nhead, c.num_layers, c.dim_feedforward, c.dropout, c.norm_first) == (256, 4, 2, 2048, 0.1, False)
+    rpr = _rpr(num_layers=4)
+    assert len(rpr.encoder.layers) == 4 and not rpr.encoder.layers[0].norm_first
+    assert PAERPRConfig(**dataclasses.asdict(c)) == c
+
+
+def test_token_type_embedding_breaks_the_image_pae_symmetry():
+    """Without token types, swapping the image latents with the PAE latents cannot change the output."""
+    z_x, z_q, pose, scene = _inputs()
+    for with_types, expect_equal in [(False, True), (True, False)]:
+        rpr = _rpr(token_type_embedding=with_types)
+        with torch.no_grad():
+            p_x, p_q = rpr.pae(pose, scene)
+            rel = rpr.relative(z_x, z_q, pose, scene)
+            rpr.pae.forward = lambda pose_b7, scene_b: (z_x, z_q)  # the PAE now returns the image latents
+            rel_swapped = rpr.relative(p_x, p_q, pose, scene)
+        assert torch.allclose(rel, rel_swapped, atol=1e-5) == expect_equal
+
+
+def test_refine_step_is_pose_composed_with_inverted_relative():
+    rpr = _rpr()
+    z_x, z_q, pose, scene = _inputs()
+    raw_pose = torch.cat([pose[:, :3], -2.0 * pose[:, 3:]], dim=1)  # unnormalised, w <= 0: refine_step normalises
+    with torch.no_grad():
+        refined, rel = rpr.refine_step_with_relative(z_x, z_q, raw_pose, scene)
+        rel_direct = rpr.relative(z_x, z_q, pose, scene)
+    torch.testing.assert_close(rel, rel_direct)
+    t_inv, q_inv = pose_torch.invert_relative_pose(rel[:, :3], rel[:, 3:])
+    t_exp, q_exp = pose_torch.apply_relative_pose(pose[:, :3], pose[:, 3:], t_inv, q_inv)
+    torch.testing.assert_close(refined, torch.cat([t_exp, q_exp], 1))
+    torch.testing.assert_close(rpr.refine_step(z_x, z_q, raw_pose, scene), refined)
+    assert torch.all(refined[:, 3] >= 0)
+    torch.testing.assert_close(refined[:, 3:].norm(dim=1), torch.ones(3))
+
+
+def test_refine_step_recovers_the_query_from_an_exact_relative_pose(rng):
+    """If relative() predicted exactly query -> pose (numpy reference math), refine_step returns the query."""
+    q_query = np_pose.normalize_quat(rng.normal(size=(3, 4)))
+    q_pose = np_pose.normalize_quat(rng.normal(size=(3, 4)))
+    t_query, t_pose = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+    t_rel, q_rel = np_pose.relative_pose(t_query, q_query, t_pose, q_pose)
+    rpr = _rpr()
+    rel_b7 = torch.from_numpy(np.concatenate([t_rel, q_rel], 1)).float()
+    rpr.relative = lambda z_x, z_q, pose_b7, scene_b: rel_b7
+    pose_b7 = torch.from_numpy(np.concatenate([t_pose, q_pose], 1)).float()
+    refined = rpr.refine_step(torch.zeros(3, 256), torch.zeros(3, 256), pose_b7, torch.zeros(3, dtype=torch.int64))
+    np.testing.assert_allclose(refined[:, :3].numpy(), t_query, atol=1e-5)
+    np.testing.assert_allclose(refined[:, 3:].numpy(), q_query, atol=1e-5)
+
+
+def test_modes_need_matching_visual_encoder(tiny_apr_config, images):
+    pae = PoseAutoEncoder(PAEConfig(NUM_SCENES))
+    with pytest.raises(ValueError, match="needs an MSTransformer"):
+        PAERPR(PAERPRConfig(visual_encoder="paper"), pae)
+    with pytest.raises(ValueError, match="needs no visual encoder"):
+        PAERPR(PAERPRConfig(), pae, MSTransformer(tiny_apr_config))
+    with pytest.raises(ValueError, match="'shared' or 'paper'"):
+        PAERPRConfig(visual_encoder="frozen")
+    with pytest.raises(RuntimeError, match="shared"):
+        PAERPR(PAERPRConfig(), pae).encode_image(images, torch.zeros(2, dtype=torch.int64))
+
+
+def test_paper_mode_uses_its_own_ms_transformer(tiny_apr_config, images):
+    torch.manual_seed(0)
+    rpr = PAERPR.build(PAERPRConfig(visual_encoder="paper"), PAEConfig(NUM_SCENES), tiny_apr_config).eval()
+    _, _, pose, _ = _inputs(2)
+    scene = torch.tensor([1, 2])
+    with torch.no_grad():
+        out = rpr.visual_encoder(images, scene)
+        rel = rpr(pose, scene, img_b3hw=images)
+        expected = rpr.relative(out.latent_x, out.latent_q, pose, scene)
+    torch.testing.assert_close(rel, expected)
+    with pytest.raises(ValueError, match="exactly one"):
+        rpr(pose, scene)
