@@ -8,7 +8,7 @@ lists and a few sample images::
                            latent_x_all [batch,S,256], latent_q_all [batch,S,256]
     image_encoder.onnx     (visual_encoder == "paper" only) image -> latent_x_all, latent_q_all
     refine_step.onnx       latent_x, latent_q [batch,256], pose [batch,7], scene int64 [batch]
-                           -> pose [batch,7] (refined, q unit, w >= 0), rel_pose [batch,7] (raw)
+                           -> refined_pose [batch,7] (q unit, w >= 0), rel_pose [batch,7] (raw)
     samples/*.png          test-split images, ground truth in ``manifest.samples``
 
 Poses are 7-vectors ``[t (3), q (4)]``: t the camera centre in the world frame (metres), q the
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections.abc import Callable, Iterable
 from pathlib import Path, PurePosixPath
 from typing import Any, Literal
@@ -39,6 +40,14 @@ GRAPH_NAMES = {
     "paper": ("apr", "image_encoder", "refine_step"),
 }
 """Graphs a bundle must list, per visual-encoder mode (and no others)."""
+
+GRAPH_IO = {
+    "apr": (("image",), ("scene_logp", "pose_all", "latent_x_all", "latent_q_all")),
+    "image_encoder": (("image",), ("latent_x_all", "latent_q_all")),
+    "refine_step": (("latent_x", "latent_q", "pose", "scene"), ("refined_pose", "rel_pose")),
+}
+"""Input and output tensor names of each graph, in order. The refined pose is named
+``refined_pose``, not ``pose``: ONNX forbids a graph output with the name of a graph input."""
 
 POSE_CONVENTION = (
     "pose = [t (3), q (4)]: t is the camera centre in the world frame in metres; q is the "
@@ -181,6 +190,13 @@ class BundleManifest(_Strict):
             raise ValueError(
                 f"visual_encoder {self.visual_encoder!r} needs graphs {sorted(expected)}, got {sorted(self.graphs)}"
             )
+        for name, graph in self.graphs.items():
+            want_in, want_out = GRAPH_IO[name]
+            if tuple(graph.input_names()) != want_in or tuple(graph.output_names()) != want_out:
+                raise ValueError(
+                    f"graph {name!r} has inputs {graph.input_names()} and outputs {graph.output_names()}; "
+                    f"the contract names inputs {list(want_in)} and outputs {list(want_out)}"
+                )
         if self.default_iterations > self.max_iterations:
             raise ValueError(f"default_iterations {self.default_iterations} > max_iterations {self.max_iterations}")
         for sample in self.samples:
@@ -308,10 +324,14 @@ def write_bundle(
     `build(tmp_dir)` writes the graphs and samples into the temporary sibling folder `tmp_dir` and
     returns the manifest describing them (``graph_spec`` computes the checksums). The manifest is
     written, the bundle is re-read with ``load_manifest(verify=True)``, and only then is the folder
-    renamed onto `out_dir`; any error leaves an existing `out_dir` untouched.
+    renamed onto `out_dir`; any error leaves an existing `out_dir` untouched. The folder and the
+    manifest get modes 0755 / 0644 (temporary files are created private), so a service running
+    as another user can read the bundle.
     """
     out_dir = Path(out_dir)
     with atomic_dir(out_dir, overwrite=overwrite) as tmp_dir:
-        write_manifest(tmp_dir, build(tmp_dir))
+        manifest_path = write_manifest(tmp_dir, build(tmp_dir))
         load_manifest(tmp_dir, verify=True)
+        os.chmod(manifest_path, 0o644)
+        os.chmod(tmp_dir, 0o755)
     return out_dir

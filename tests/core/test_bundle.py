@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 
 from larpose.bundle import (
+    GRAPH_IO,
     MANIFEST_NAME,
     POSE_CONVENTION,
     BundleManifest,
@@ -27,12 +28,12 @@ def _build(tmp: Path, payload: bytes = b"apr-graph") -> BundleManifest:
     (tmp / "weights.bin").write_bytes(b"\x00" * 10)
     (tmp / "samples").mkdir()
     (tmp / "samples" / "a-000.png").write_bytes(b"png")
-    image = TensorSpec(name="image", dtype="float32", shape=["batch", 3, 8, 8])
+    def specs(names):  # shapes do not matter to the manifest checks
+        return [TensorSpec(name=n, dtype="int64" if n == "scene" else "float32", shape=["batch"]) for n in names]
+
     graphs = {
-        "apr": graph_spec(tmp, "apr.onnx", [image], [TensorSpec(name="scene_logp", dtype="float32", shape=["batch", 2])],
-                          data_files=["weights.bin"]),
-        "refine_step": graph_spec(tmp, "refine_step.onnx", [TensorSpec(name="scene", dtype="int64", shape=["batch"])],
-                                  [TensorSpec(name="pose", dtype="float32", shape=["batch", 7])]),
+        "apr": graph_spec(tmp, "apr.onnx", *map(specs, GRAPH_IO["apr"]), data_files=["weights.bin"]),
+        "refine_step": graph_spec(tmp, "refine_step.onnx", *map(specs, GRAPH_IO["refine_step"])),
     }
     return BundleManifest(
         bundle_id=bundle_id_for(graphs),
@@ -63,7 +64,7 @@ def test_round_trip(bundle: Path):
     assert manifest.scene_id("b") == 1
     assert manifest.graphs["apr"].sha256 == sha256_file(bundle / "apr.onnx")
     assert manifest.graphs["apr"].data_files[0].file == "weights.bin"
-    assert manifest.graphs["refine_step"].inputs[0].shape == ["batch"]
+    assert manifest.graphs["refine_step"].output_names() == ["refined_pose", "rel_pose"]
     assert manifest.preprocess.mean == (0.5, 0.5, 0.5)
     assert manifest.files() == ["apr.onnx", "weights.bin", "refine_step.onnx", "samples/a-000.png"]
     assert sorted(p.name for p in bundle.parent.iterdir()) == ["bundle"]  # no temporary left
@@ -117,6 +118,7 @@ def test_rejects_invalid_json(bundle: Path):
         (lambda m: m["graphs"]["apr"].update(file="../apr.onnx"), "not a plain relative path"),
         (lambda m: m["graphs"]["apr"].update(sha256="XYZ"), "not a lowercase hex sha256"),
         (lambda m: m["preprocess"].update(crop_size=11), "crop_size 11 exceeds resize_shorter 10"),
+        (lambda m: m["graphs"]["refine_step"]["outputs"][0].update(name="pose"), "the contract names inputs"),
     ],
 )
 def test_rejects_invalid_manifest(bundle: Path, edit, message):
@@ -162,3 +164,8 @@ def test_write_bundle_failure_keeps_existing(bundle: Path):
     assert sorted(p.name for p in bundle.parent.iterdir()) == ["bundle"]
     with pytest.raises(FileExistsError):
         write_bundle(bundle, _build)
+
+
+def test_written_bundle_is_world_readable(bundle: Path):
+    assert (bundle / MANIFEST_NAME).stat().st_mode & 0o777 == 0o644
+    assert bundle.stat().st_mode & 0o777 == 0o755
