@@ -53,7 +53,7 @@ class _ImageBranch(nn.Module):
 
     def __init__(self, d_latent: int, pretrained: bool):
         super().__init__()
-        self.backbone = EfficientNetLite0()
+        self.backbone = EfficientNetLite0(last_feature="reduction_5")  # up to the 1280-ch head conv, no classifier
         if pretrained:
             load_imagenet_weights(self.backbone)
         self.fc_x = nn.Sequential(nn.Linear(HEAD_CHANNELS, d_latent), nn.ReLU())

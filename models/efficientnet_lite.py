@@ -89,12 +89,23 @@ class EfficientNetLite0(nn.Module):
     reduction_3 (40, /8), reduction_4 (112, /16), reduction_5 (1280, /32, after the head conv).
     """
 
-    def __init__(self, num_classes: int = 1000):
+    def __init__(self, num_classes: int = 1000, last_feature: str | None = None):
+        """``last_feature`` (e.g. "reduction_4") builds only the layers up to that map, for feature extraction:
+        no classifier, ``forward`` unavailable, ``feature_info`` lists the maps up to it."""
         super().__init__()
+        info = lite0_feature_info()
+        if last_feature is not None:
+            names = [i["name"] for i in info]
+            if last_feature not in names:
+                raise KeyError(f"unknown feature {last_feature!r}; known: {names}")
+            info = info[: names.index(last_feature) + 1]
+        self.feature_info = info
+        last_module = info[-1]["module"] if last_feature is not None else "head"
+        num_stages = len(LITE0_STAGES) if last_module == "head" else int(last_module.split(".")[1]) + 1
         self.stem = ConvBNAct(3, STEM_CHANNELS, 3, stride=2)
         stages = []
         in_ch = STEM_CHANNELS
-        for spec in LITE0_STAGES:
+        for spec in LITE0_STAGES[:num_stages]:
             blocks = []
             for i in range(spec.repeats):
                 stride = spec.stride if i == 0 else 1
@@ -102,13 +113,12 @@ class EfficientNetLite0(nn.Module):
                 in_ch = spec.out_channels
             stages.append(nn.Sequential(*blocks))
         self.stages = nn.ModuleList(stages)
-        self.head = ConvBNAct(in_ch, HEAD_CHANNELS, 1)
-        self.pool = nn.AdaptiveAvgPool2d(1)
-        self.classifier = nn.Linear(HEAD_CHANNELS, num_classes)
-        self.feature_info = _feature_info()
+        self.head = ConvBNAct(in_ch, HEAD_CHANNELS, 1) if last_module == "head" else None
+        self.classifier = nn.Linear(HEAD_CHANNELS, num_classes) if last_feature is None else None
         self._init_weights()
 
     def _init_weights(self) -> None:
+        """As the efficientnet_pytorch / timm EfficientNets: He-normal (fan out) convs, unit BN, uniform FC."""
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out")
@@ -147,11 +157,13 @@ class EfficientNetLite0(nn.Module):
 
     def forward(self, x_b3hw: torch.Tensor) -> torch.Tensor:
         """ImageNet logits (B, 1000)."""
+        if self.classifier is None:
+            raise RuntimeError("a truncated EfficientNetLite0 (last_feature set) has no classifier")
         x = self.forward_features(x_b3hw, ("reduction_5",))["reduction_5"]
-        return self.classifier(self.pool(x).flatten(1))
+        return self.classifier(x.mean(dim=(2, 3)))
 
 
-def _feature_info() -> list[dict]:
+def lite0_feature_info() -> list[dict]:
     """Last module before each stride change, with its output channels and total stride."""
     info = []
     reduction = 2  # after the stem
@@ -180,13 +192,16 @@ def imagenet_weights_path() -> str:
 
 
 def map_imagenet_state_dict(source: dict[str, torch.Tensor], model: EfficientNetLite0) -> dict[str, torch.Tensor]:
-    """Rename the package's tensors onto ``model``'s keys, pairing them in order; shapes must agree."""
+    """Rename the package's tensors onto ``model``'s keys, pairing them in order; shapes must agree.
+
+    A truncated model (``last_feature``) takes the leading tensors; the rest (later stages, head, classifier) are
+    left out.
+    """
     target_keys = list(model.state_dict())
-    if len(source) != NUM_WEIGHT_TENSORS or len(target_keys) != NUM_WEIGHT_TENSORS:
-        raise ValueError(
-            f"expected {NUM_WEIGHT_TENSORS} tensors, got {len(source)} in the weights file and "
-            f"{len(target_keys)} in the model"
-        )
+    if len(source) != NUM_WEIGHT_TENSORS:
+        raise ValueError(f"expected {NUM_WEIGHT_TENSORS} tensors in the weights file, got {len(source)}")
+    if model.classifier is not None and len(target_keys) != NUM_WEIGHT_TENSORS:
+        raise ValueError(f"the full model should have {NUM_WEIGHT_TENSORS} tensors, has {len(target_keys)}")
     target_shapes = {k: v.shape for k, v in model.state_dict().items()}
     mapped = {}
     for (src_key, tensor), dst_key in zip(source.items(), target_keys):
@@ -197,7 +212,7 @@ def map_imagenet_state_dict(source: dict[str, torch.Tensor], model: EfficientNet
 
 
 def load_imagenet_weights(model: EfficientNetLite0, path: str | None = None) -> EfficientNetLite0:
-    """Load the ImageNet weights (strict) into ``model`` in place and return it.
+    """Load the ImageNet weights (strict: every tensor of ``model`` gets one) in place and return it.
 
     They expect inputs normalised with ``IMAGENET_WEIGHTS_MEAN`` / ``IMAGENET_WEIGHTS_STD``.
     """

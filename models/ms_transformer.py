@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from models.efficientnet_lite import EfficientNetLite0, load_imagenet_weights
+from models.efficientnet_lite import EfficientNetLite0, lite0_feature_info, load_imagenet_weights
 from models.layers import PoseRegressor, PositionEmbeddingLearned, TransformerDecoder, TransformerEncoder, xavier_init_
 
 
@@ -26,7 +26,8 @@ class MSTransformerConfig:
     Differences from the reference (yolish/multi-scene-pose-transformer, EMSTransPoseNet):
     - Backbone: EfficientNet-Lite0 (ImageNet weights from PyPI) instead of EfficientNet-B0 (a pickled
       efficientnet_pytorch model); same strides and widths (40 ch /8, 112 ch /16), no squeeze-excitation, ReLU6.
-      Its weights expect inputs normalised with mean 0.5 / std 0.5 (``models.efficientnet_lite``).
+      Its weights expect inputs normalised with mean 0.5 / std 0.5 (``models.efficientnet_lite``). Layers past the
+      deepest map used (reduction_4) are not built: 0.70 M backbone parameters instead of 4.65 M.
     - ``nhead``: the reference configs say ``"nheads": 4`` but the code reads ``nhead`` and silently runs the
       default 8 (research notes §2.2). 8 is what produced the published numbers, so 8 is the default here.
     - Orientation layers: 6/6 as in every PAE-repo config (the MST repo's 7Scenes config says 4/4).
@@ -116,7 +117,9 @@ class MSTransformer(nn.Module):
     def __init__(self, config: MSTransformerConfig):
         super().__init__()
         self.config = config
-        self.backbone = EfficientNetLite0()
+        reduction = {info["name"]: info["reduction"] for info in lite0_feature_info()}
+        deepest = max((config.feature_t, config.feature_rot), key=lambda name: reduction[name])
+        self.backbone = EfficientNetLite0(last_feature=deepest)  # layers past the deepest map are never built
         if config.pretrained_backbone:
             load_imagenet_weights(self.backbone)
         c = config

@@ -18,6 +18,11 @@ from models.efficientnet_lite import (  # noqa: E402
 IMAGENET_CAT_IDS = range(281, 286)  # tabby, tiger cat, Persian, Siamese, Egyptian cat
 
 
+@pytest.fixture(scope="module")
+def lite0_imagenet():
+    return load_imagenet_weights(EfficientNetLite0()).eval()
+
+
 def test_feature_info_matches_real_maps():
     model = EfficientNetLite0().eval()
     names = tuple(info["name"] for info in model.feature_info)
@@ -37,6 +42,22 @@ def test_forward_features_stops_at_deepest_requested_map():
     with torch.no_grad():
         out = model.forward_features(torch.zeros(1, 3, 64, 64))
     assert set(out) == {"reduction_3", "reduction_4"} and calls == []
+
+
+def test_truncated_backbone_matches_the_full_one(lite0_imagenet):
+    truncated = load_imagenet_weights(EfficientNetLite0(last_feature="reduction_4")).eval()
+    assert [i["name"] for i in truncated.feature_info] == ["reduction_1", "reduction_2", "reduction_3", "reduction_4"]
+    assert len(truncated.stages) == 5 and truncated.head is None and truncated.classifier is None
+    x = torch.randn(1, 3, 64, 64, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        full_maps = lite0_imagenet.forward_features(x)
+        maps = truncated.forward_features(x)
+    torch.testing.assert_close(maps["reduction_3"], full_maps["reduction_3"])
+    torch.testing.assert_close(maps["reduction_4"], full_maps["reduction_4"])
+    with pytest.raises(RuntimeError, match="no classifier"):
+        truncated(x)
+    with pytest.raises(KeyError, match="reduction_5"):
+        truncated.forward_features(x, ("reduction_5",))
 
 
 def test_rejects_unknown_feature_name():
@@ -81,11 +102,6 @@ def _photo_224(rgb: np.ndarray) -> torch.Tensor:
 
 def _normalise(x: torch.Tensor, mean, std) -> torch.Tensor:
     return (x - torch.tensor(mean)[:, None, None]) / torch.tensor(std)[:, None, None]
-
-
-@pytest.fixture(scope="module")
-def lite0_imagenet():
-    return load_imagenet_weights(EfficientNetLite0()).eval()
 
 
 def test_imagenet_weights_classify_chelsea_as_a_cat(lite0_imagenet):
