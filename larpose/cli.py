@@ -17,6 +17,9 @@ from larpose.errors import LarposeError
 
 COMMAND_MODULES = (
     "larpose.data.cli",
+    "training.cli",
+    "export.cli",
+    "service.cli",
 )
 
 

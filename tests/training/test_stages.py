@@ -1,0 +1,139 @@
+"""The smoke profile end to end on the tiny dataset: every stage trains, lowers its loss, writes
+loadable checkpoints and metrics, and is skipped or resumed as documented."""
+
+import dataclasses
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from larpose.cli import build_parser  # noqa: E402
+from larpose.cli import main as cli_main  # noqa: E402
+from larpose.errors import CheckpointError, MissingExtraError  # noqa: E402
+from models.pose_autoencoder import PoseAutoEncoder  # noqa: E402
+from training import train_apr, train_pae  # noqa: E402
+from training.checkpoint import REQUIRED_KEYS, dataset_hash, load_checkpoint  # noqa: E402
+from training.datasets import load_dataset  # noqa: E402
+from training.evaluate import evaluate_pae  # noqa: E402
+from training.profiles import SMOKE  # noqa: E402
+from training.train_pae import apr_latents, load_pae  # noqa: E402
+from training.train_rpr import load_rpr  # noqa: E402
+
+STAGE_KINDS = {"apr": "apr", "pae": "pae", "rpr": "pae_rpr", "image_rpr": "image_rpr",
+               "concat_pae_rpr": "concat_pae_rpr"}
+
+
+@pytest.mark.parametrize("name", list(STAGE_KINDS))
+def test_every_stage_lowers_its_loss_and_writes_a_contract_checkpoint(smoke_run, tiny_dataset, name):
+    ckpt = load_checkpoint(smoke_run / f"{name}.pt", STAGE_KINDS[name])
+    assert set(REQUIRED_KEYS) <= set(ckpt)
+    history = ckpt["metrics"]["train_history"]
+    assert len(history) >= 2 and history[-1]["loss"] < history[0]["loss"]
+    assert ckpt["scenes"] == ["aisle", "shelf"]
+    assert ckpt["dataset"]["hash"] == dataset_hash(tiny_dataset)
+    assert ckpt["epoch"] == len(history) and ckpt["step"] == sum(h["steps"] for h in history)
+    assert ckpt["train_config"]["profile"] == "smoke" and ckpt["versions"]["torch"] == str(torch.__version__)
+    assert not (smoke_run / f"{name}_last.pt").exists()
+    on_disk = json.loads((smoke_run / f"{name}_metrics.json").read_text())
+    assert on_disk["test"].keys() == ckpt["metrics"]["test"].keys()
+    for summary in on_disk["test"].values():
+        assert set(summary["scenes"]) == {"aisle", "shelf"}
+        assert all(np.isfinite(s["median_position_m"]) for s in summary["scenes"].values())
+
+
+def test_rpr_metrics_compare_the_apr_with_one_to_three_refinements(smoke_run):
+    metrics = json.loads((smoke_run / "rpr_metrics.json").read_text())
+    assert list(metrics["test"]) == ["apr", "refined_1", "refined_2", "refined_3"]
+    apr = json.loads((smoke_run / "apr_metrics.json").read_text())["test"]["apr"]
+    assert metrics["test"]["apr"]["mean_of_medians"] == pytest.approx(apr["mean_of_medians"])
+    assert metrics["pairs"]["camnet"] > 0 and metrics["pairs"]["perturbed_per_epoch"] == 48
+    baselines = json.loads((smoke_run / "baselines_metrics.json").read_text())
+    assert list(baselines["test"]) == ["apr", "image_rpr", "concat_pae_rpr"]
+
+
+def test_pae_fit_brings_its_latents_close_to_the_aprs(smoke_run, tiny_dataset):
+    history = load_checkpoint(smoke_run / "pae.pt", "pae")["metrics"]["train_history"]
+    assert history[-1]["latent_mse"] < history[0]["latent_mse"] / 3
+    scene_list, train, _ = load_dataset(tiny_dataset)
+    apr = train_apr.load_apr(smoke_run / "apr.pt")
+    latents = apr_latents(smoke_run, "train", apr, tiny_dataset, train, SMOKE)
+    trained = load_pae(smoke_run / "pae.pt")
+    torch.manual_seed(SMOKE.seed)
+    untrained = PoseAutoEncoder(trained.config)
+    mse_trained = evaluate_pae(apr, trained, latents, train, scene_list)["pae_from_ground_truth"]["latent_mse"]
+    mse_untrained = evaluate_pae(apr, untrained, latents, train, scene_list)["pae_from_ground_truth"]["latent_mse"]
+    assert mse_trained < mse_untrained / 5
+
+
+def test_frozen_parts_are_cached_and_not_changed(smoke_run):
+    assert (smoke_run / "cache" / "apr_latents_train.pt").is_file()
+    assert (smoke_run / "cache" / "apr_latents_test.pt").is_file()
+    assert len(list((smoke_run / "pairs").glob("camnet_pairs_*.csv"))) == 1
+    rpr = load_rpr(smoke_run / "rpr.pt")
+    pae = load_pae(smoke_run / "pae.pt")
+    for a, b in zip(rpr.pae.state_dict().values(), pae.state_dict().values()):  # smoke: finetune_pae=False
+        assert torch.equal(a, b)
+
+
+def test_finished_stage_is_skipped(smoke_run, tiny_dataset):
+    before = (smoke_run / "apr.pt").stat().st_mtime_ns
+    assert train_apr.main(SMOKE, tiny_dataset, smoke_run) == smoke_run / "apr.pt"
+    assert (smoke_run / "apr.pt").stat().st_mtime_ns == before
+
+
+def test_cli_all_skips_finished_stages(smoke_run, tiny_dataset, capsys):
+    mtimes = {n: (smoke_run / f"{n}.pt").stat().st_mtime_ns for n in ("apr", "pae", "rpr")}
+    assert cli_main(["train", "all", "--data", str(tiny_dataset), "--profile", "smoke", "--out", str(smoke_run)]) == 0
+    assert capsys.readouterr().out.split() == [str(smoke_run / f"{n}.pt") for n in ("apr", "pae", "rpr")]
+    assert mtimes == {n: (smoke_run / f"{n}.pt").stat().st_mtime_ns for n in ("apr", "pae", "rpr")}
+
+
+def test_stage_resumes_from_its_last_epoch(smoke_run, tiny_dataset, tmp_path):
+    """A PAE interrupted after epoch 2 of 4 resumes at epoch 3 with the same first epochs."""
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(smoke_run / "apr.pt", run / "apr.pt")
+    shutil.copytree(smoke_run / "cache", run / "cache")
+    def with_epochs(n):
+        return dataclasses.replace(SMOKE, pae=dataclasses.replace(SMOKE.pae, optim=dataclasses.replace(
+            SMOKE.pae.optim, epochs=n)))
+
+    short = with_epochs(2)
+    first = load_checkpoint(train_pae.main(short, tiny_dataset, run), "pae")
+    (run / "pae.pt").rename(run / "pae_last.pt")  # as if the 4-epoch run had stopped after epoch 2
+    resumed = load_checkpoint(train_pae.main(with_epochs(4), tiny_dataset, run), "pae")
+    assert resumed["epoch"] == 4 and [h["epoch"] for h in resumed["metrics"]["train_history"]] == [1, 2, 3, 4]
+    assert resumed["metrics"]["train_history"][:2] == first["metrics"]["train_history"]
+    assert resumed["step"] == 2 * first["step"]
+
+
+def test_rejects_a_pae_whose_apr_was_retrained(smoke_run, tiny_dataset, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(smoke_run, run, ignore=shutil.ignore_patterns("cache", "pairs"))
+    ckpt = load_checkpoint(run / "apr.pt", "apr")
+    ckpt["step"] += 1
+    torch.save(ckpt, run / "apr.pt")
+    with pytest.raises(CheckpointError, match="pae.pt: was trained from other apr"):
+        train_pae.main(SMOKE, tiny_dataset, run)
+
+
+def test_cli_names_the_missing_extra(monkeypatch, tmp_path):
+    """Without torch (simulated: find_spec reports it absent) the handler names the extra to install."""
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "torch" else real(name, *a))
+    args = build_parser().parse_args(["train", "apr", "--data", str(tmp_path), "--out", str(tmp_path)])
+    with pytest.raises(MissingExtraError, match=r"larpose\[train\]"):
+        args.handler(args)
+
+
+def test_cli_module_does_not_import_torch():
+    code = "import sys, larpose.cli, training.cli; larpose.cli.build_parser(); print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

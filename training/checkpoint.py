@@ -1,0 +1,103 @@
+"""Training checkpoints: one dict per file, written atomically, read with ``weights_only=True``.
+
+Contract (notes/contracts.md): ``{"kind", "model_config", "state_dict", "optimizer", "epoch", "step",
+"scenes", "dataset": {"dir", "hash"}, "train_config", "versions", "metrics"}``; stages may add keys
+(``scheduler``, ``loss_state``, ``components`` ...). Only tensors and plain Python values are stored,
+so ``torch.load(path, weights_only=True)`` can read every checkpoint larpose writes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import platform
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+import larpose
+from larpose.errors import CheckpointError
+from larpose.fsio import atomic_write_bytes
+
+KINDS = ("apr", "pae", "pae_rpr", "image_rpr", "concat_pae_rpr")
+REQUIRED_KEYS = (
+    "kind", "model_config", "state_dict", "optimizer", "epoch", "step", "scenes", "dataset",
+    "train_config", "versions", "metrics",
+)
+_DATASET_FILES = ("scenes.json", "intrinsics.json", "labels/train.csv", "labels/test.csv")
+
+
+def versions() -> dict[str, str]:
+    return {
+        "larpose": getattr(larpose, "__version__", "unknown"),
+        "python": platform.python_version(),
+        "torch": str(torch.__version__),
+        "numpy": str(np.__version__),
+    }
+
+
+def dataset_hash(data_dir: str | Path) -> str:
+    """sha256 over the dataset's scene list, intrinsics and label CSVs (those present).
+
+    The labels hold every image path and pose, so two folders with the same hash hold the same
+    frames and labels; image pixels are not hashed (that would read the whole dataset).
+    """
+    data_dir = Path(data_dir)
+    digest = hashlib.sha256()
+    for name in _DATASET_FILES:
+        path = data_dir / name
+        if path.is_file():
+            digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+def dataset_info(data_dir: str | Path) -> dict[str, str]:
+    return {"dir": str(Path(data_dir).resolve()), "hash": dataset_hash(data_dir)}
+
+
+def save_checkpoint(path: str | Path, checkpoint: dict[str, Any]) -> Path:
+    """Validate the contract keys, torch.save to memory, check that ``weights_only`` loading reads
+    it back (only tensors and plain Python values inside), then write atomically."""
+    missing = [k for k in REQUIRED_KEYS if k not in checkpoint]
+    if missing:
+        raise ValueError(f"checkpoint for {path} lacks {missing}")
+    if checkpoint["kind"] not in KINDS:
+        raise ValueError(f"unknown checkpoint kind {checkpoint['kind']!r}; expected one of {KINDS}")
+    buffer = io.BytesIO()
+    torch.save(checkpoint, buffer)
+    buffer.seek(0)
+    try:
+        torch.load(buffer, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"checkpoint for {path} holds objects weights_only loading rejects: {exc}") from exc
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
+def load_checkpoint(path: str | Path, kind: str | None = None) -> dict[str, Any]:
+    """Read a checkpoint (CPU tensors); CheckpointError if missing, unreadable, of another kind or
+    lacking contract keys."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(path, "no such checkpoint")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for truncated or foreign files
+        raise CheckpointError(path, f"cannot be read as a checkpoint ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(checkpoint, dict):
+        raise CheckpointError(path, f"holds a {type(checkpoint).__name__}, expected a dict")
+    missing = [k for k in REQUIRED_KEYS if k not in checkpoint]
+    if missing:
+        raise CheckpointError(path, f"lacks the keys {missing}")
+    if kind is not None and checkpoint["kind"] != kind:
+        raise CheckpointError(path, f"is a {checkpoint['kind']!r} checkpoint, expected {kind!r}")
+    return checkpoint
+
+
+def check_same_dataset(checkpoint: dict[str, Any], path: str | Path, scenes: list[str], data_hash: str) -> None:
+    """CheckpointError unless the checkpoint was trained on these scenes (same order) and dataset."""
+    if list(checkpoint["scenes"]) != list(scenes):
+        raise CheckpointError(path, f"was trained on scenes {checkpoint['scenes']}, this dataset has {scenes}")
+    if checkpoint["dataset"]["hash"] != data_hash:
+        raise CheckpointError(path, "was trained on a different dataset (labels hash differs); pass --overwrite to retrain")

@@ -1,0 +1,159 @@
+"""The torch reference pipeline, per frame: APR estimate, then PAE-based RPR refinement.
+
+``localize_frames`` is the pipeline a bundle must reproduce: the APR estimates the pose and the
+scene (argmax, ground truth hidden); each refinement iteration recomputes the query's image latents
+(the APR's in "shared" mode, the RPR's own MS-Transformer in "paper" mode) and applies one
+``refine_step`` from the current estimate, as the reference's test loop does. Scores come from
+``larpose.metrics`` (median errors per scene, mean of medians, recalls).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from larpose.data.scene_list import SceneList
+from larpose.metrics import pose_errors, summarize_by_scene
+from larpose.pose import apply_relative_pose, invert_relative_pose, normalize_quat
+from models import pose_torch
+from models.ms_transformer import MSTransformer
+from models.pae_rpr import PAERPR
+from models.pose_autoencoder import PoseAutoEncoder
+from training.datasets import FrameImages, Split, inference_batches
+
+
+def _unit_pose(pose_b7: torch.Tensor) -> torch.Tensor:
+    t, q = pose_torch.split_pose(pose_b7)
+    return pose_torch.join_pose(t, pose_torch.normalize_quat(q))
+
+
+@torch.no_grad()
+def localize_batch(apr: MSTransformer, rpr: PAERPR | None, img_b3hw: torch.Tensor,
+                   iterations: int) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """([APR pose, after 1 refinement, ..., after `iterations`] each (B, 7) unit q, scene (B,) int64)."""
+    out = apr(img_b3hw)
+    scene = out.scene
+    pose = _unit_pose(out.pose)
+    poses = [pose]
+    for _ in range(iterations if rpr is not None else 0):
+        if rpr.config.visual_encoder == "shared":
+            again = apr(img_b3hw, scene)
+            z_x, z_q = again.latent_x, again.latent_q
+        else:
+            z_x, z_q = rpr.encode_image(img_b3hw, scene)
+        pose = rpr.refine_step(z_x, z_q, pose, scene)
+        poses.append(pose)
+    return poses, scene
+
+
+def localize_frames(apr: MSTransformer, rpr: PAERPR | None, images: FrameImages, rows: np.ndarray,
+                    iterations: int, batch_size: int, desc: str = "localize") -> dict[str, np.ndarray]:
+    """Per-frame estimates of the frames `rows`: {"apr": (N, 7), "refined_1": ..., "scene": (N,)}.
+
+    Models are put in eval mode. Poses are float64 [t, unit q w >= 0]."""
+    apr.eval()
+    if rpr is not None:
+        rpr.eval()
+    names = ["apr"] + [f"refined_{i}" for i in range(1, (iterations if rpr is not None else 0) + 1)]
+    chunks: dict[str, list[np.ndarray]] = {n: [] for n in names + ["scene"]}
+    for batch in tqdm(inference_batches(len(rows), batch_size), desc=desc, unit="batch", leave=False):
+        poses, scene = localize_batch(apr, rpr, images.test_batch(rows[batch]), iterations)
+        for name, pose in zip(names, poses):
+            chunks[name].append(pose.double().numpy())
+        chunks["scene"].append(scene.numpy())
+    return {k: np.concatenate(v) if v else np.zeros((0, 7)) for k, v in chunks.items()}
+
+
+def score(estimates: dict[str, np.ndarray], split: Split, scene_list: SceneList) -> dict[str, dict]:
+    """{method: summarize_by_scene(...) + "scene_accuracy"} against the split's ground truth."""
+    out = {}
+    for name, pose in estimates.items():
+        if name == "scene":
+            continue
+        pos, rot = pose_errors(pose[:, :3], pose[:, 3:], split.labels.t, split.labels.q)
+        out[name] = summarize_by_scene(split.labels.scene, pos, rot, scene_order=scene_list.names)
+    if "scene" in estimates:
+        accuracy = float(np.mean(estimates["scene"] == split.scene_ids))
+        for summary in out.values():
+            summary["scene_accuracy"] = accuracy
+    return out
+
+
+def headline(metrics: dict[str, dict]) -> dict[str, tuple[float, float]]:
+    """{method: (mean of median position errors m, of median orientation errors deg)}."""
+    return {k: (v["mean_of_medians"]["position_m"], v["mean_of_medians"]["orientation_deg"]) for k, v in metrics.items()}
+
+
+@torch.no_grad()
+def evaluate_pae(apr: MSTransformer, pae: PoseAutoEncoder, latents: dict[str, np.ndarray], split: Split,
+                 scene_list: SceneList, batch_size: int = 256) -> dict[str, dict]:
+    """How well the PAE stands in for the APR on frames whose APR outputs are cached in `latents`
+    (see train_pae.apr_latents): the reference's test (APR estimate and argmax scene -> PAE -> APR
+    heads) and the ground-truth reading (GT pose and scene -> PAE -> heads), each scored against
+    the ground truth, plus the mean squared latent distance of both to the APR's own latents."""
+    pae.eval()
+    est = torch.from_numpy(latents["pose_pred"])
+    scene_pred = torch.from_numpy(latents["scene_pred"])
+    gt = torch.from_numpy(split.poses)
+    scene_gt = torch.from_numpy(split.scene_ids)
+    decoded: dict[str, list[np.ndarray]] = {"pae_from_apr_estimate": [], "pae_from_ground_truth": []}
+    mse = {"pae_from_apr_estimate": 0.0, "pae_from_ground_truth": 0.0}
+    targets = {"pae_from_apr_estimate": ("z_x_pred", "z_q_pred"), "pae_from_ground_truth": ("z_x_gt", "z_q_gt")}
+    for rows in inference_batches(len(split), batch_size):
+        for name, (pose, scene) in (("pae_from_apr_estimate", (est[rows], scene_pred[rows])),
+                                    ("pae_from_ground_truth", (gt[rows], scene_gt[rows]))):
+            z_x, z_q = pae(pose, scene)
+            decoded[name].append(_unit_pose(apr.forward_heads(z_x, z_q)).double().numpy())
+            tx, tq = (torch.from_numpy(latents[k][rows]) for k in targets[name])
+            mse[name] += float(((z_x - tx) ** 2).sum() + ((z_q - tq) ** 2).sum())
+    metrics = score({k: np.concatenate(v) for k, v in decoded.items()}, split, scene_list)
+    d_model = latents["z_x_gt"].shape[1]
+    for name in metrics:
+        metrics[name]["latent_mse"] = mse[name] / (2 * len(split) * d_model)
+    return metrics
+
+
+def retrieve_nearest(pose_est_n7: np.ndarray, scene_est: np.ndarray, train: Split) -> np.ndarray:
+    """(N,) train rows nearest each estimate within its estimated scene, by the reference's distance:
+    ||dt|| / max ||dt|| + ||dq|| / max ||dq|| over that scene's training poses."""
+    rows = np.empty(len(pose_est_n7), dtype=np.int64)
+    for i, (pose, scene) in enumerate(zip(pose_est_n7, scene_est)):
+        candidates = np.flatnonzero(train.scene_ids == scene)
+        if len(candidates) == 0:
+            candidates = np.arange(len(train))
+        ref = train.poses[candidates].astype(np.float64)
+        dist_t = np.linalg.norm(ref[:, :3] - pose[:3], axis=1)
+        dist_q = np.linalg.norm(ref[:, 3:] - pose[3:], axis=1)
+        total = dist_t / max(dist_t.max(), 1e-12) + dist_q / max(dist_q.max(), 1e-12)
+        rows[i] = candidates[int(np.argmin(total))]
+    return rows
+
+
+def refine_from_reference(reference_n7: np.ndarray, rel_query_to_ref_n7: np.ndarray) -> np.ndarray:
+    """Query poses (N, 7) from reference poses and the regressed relative pose query -> reference:
+    invert it and apply it onto the reference (unit q, w >= 0)."""
+    t_inv, q_inv = invert_relative_pose(rel_query_to_ref_n7[:, :3], normalize_quat(rel_query_to_ref_n7[:, 3:]))
+    t, q = apply_relative_pose(reference_n7[:, :3], reference_n7[:, 3:], t_inv, q_inv)
+    return np.concatenate([t, q], axis=-1)
+
+
+RelativeFn = Callable[[torch.Tensor, np.ndarray, np.ndarray], torch.Tensor]
+"""(query images (B,3,H,W), reference train rows (B,), reference scenes (B,)) -> rel query -> reference (B, 7)."""
+
+
+@torch.no_grad()
+def evaluate_retrieval_rpr(apr_estimates: dict[str, np.ndarray], relative: RelativeFn, images: FrameImages,
+                           rows: np.ndarray, train: Split, batch_size: int, desc: str) -> np.ndarray:
+    """A baseline RPR at test time (reference ``main_rpr.py``): the training frame whose pose is
+    nearest the APR estimate is the reference; the regressed relative pose is applied once.
+    Returns the query poses (N, 7)."""
+    reference_rows = retrieve_nearest(apr_estimates["apr"], apr_estimates["scene"], train)
+    out = []
+    for batch in tqdm(inference_batches(len(rows), batch_size), desc=desc, unit="batch", leave=False):
+        ref = reference_rows[batch]
+        rel = relative(images.test_batch(rows[batch]), ref, train.scene_ids[ref]).double().numpy()
+        out.append(refine_from_reference(train.poses[ref].astype(np.float64), rel))
+    return np.concatenate(out)

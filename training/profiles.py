@@ -1,0 +1,221 @@
+"""Training profiles: named, frozen recipes for every stage (``smoke``, ``cpu``, ``paper``).
+
+A profile composes one config per stage; model configs that need the dataset's scene count are
+built by ``model_config(num_scenes)``. Override with ``dataclasses.replace``; ``asdict`` goes into
+every checkpoint as ``train_config``.
+
+- ``smoke``: tiny inputs and a handful of steps; trains every stage on a tiny dataset in about a
+  minute (the tests use it).
+- ``cpu``: sized so apr + pae + rpr train on the default rendered benchmark (7 scenes x 4 train
+  sequences x 250 frames at 320x240) within an hour on two cores (timings in the training report).
+- ``paper``: the paper's recipe (224 crop from 256, 6/6 layers, batch 8, Adam 1e-4 eps 1e-10
+  wd 1e-4, StepLR 10/0.1, 30 epochs; RPR 2 layers on CamNet pairs, its own fine-tuned MS-Transformer).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Literal
+
+from models.baselines import ConcatPAERPRConfig, ImageRPRConfig
+from models.ms_transformer import MSTransformerConfig
+from models.pae_rpr import PAERPRConfig
+from models.pose_autoencoder import PAEConfig
+from training.pairs import CamNetPairsConfig, Perturbation
+from training.transforms import ImageConfig
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Adam + StepLR (per epoch), as the reference. max_steps_per_epoch caps an epoch (None: every
+    sample once per epoch)."""
+
+    batch_size: int = 8
+    epochs: int = 30
+    lr: float = 1e-4
+    eps: float = 1e-10
+    weight_decay: float = 1e-4
+    lr_step_epochs: int = 10
+    lr_gamma: float = 0.1
+    max_steps_per_epoch: int | None = None
+
+
+@dataclass(frozen=True)
+class APRStage:
+    """MS-Transformer training: CameraPoseLoss(s_x, s_q) + scene_loss_weight * scene NLL; the GT
+    scene selects the latents that are decoded."""
+
+    optim: OptimConfig = OptimConfig()
+    layers: int = 6  # encoder and decoder layers of both branches
+    dropout: float = 0.1
+    pretrained_backbone: bool = True
+    s_x: float = 0.0
+    s_q: float = -3.0
+    scene_loss_weight: float = 1.0
+
+    def model_config(self, num_scenes: int) -> MSTransformerConfig:
+        n = self.layers
+        return MSTransformerConfig.paper(
+            num_scenes, enc_layers_t=n, dec_layers_t=n, enc_layers_rot=n, dec_layers_rot=n,
+            dropout=self.dropout, pretrained_backbone=self.pretrained_backbone,
+        )
+
+
+@dataclass(frozen=True)
+class PAEStage:
+    """PAE distillation from the frozen APR (on cached APR latents of the training images).
+
+    pae_input: "apr_estimate" = the APR's estimated pose and argmax scene go in, the latents of that
+    scene are the target (reference code); "ground_truth" = the ground-truth pose and scene go in, the
+    latents of the ground-truth scene are the target (the paper's Eq. 1).
+    pae_pose_loss_weight: weight of CameraPoseLoss(APR heads(PAE latents), GT pose); the frozen heads
+    pass gradients to the PAE (the reference computed this term under no_grad, so it was inert).
+    """
+
+    optim: OptimConfig = OptimConfig()
+    pae_input: Literal["apr_estimate", "ground_truth"] = "ground_truth"
+    pae_pose_loss_weight: float = 1.0
+    num_freqs: int = 6
+    s_x: float = 0.0
+    s_q: float = -3.0
+
+    def __post_init__(self) -> None:
+        if self.pae_input not in ("apr_estimate", "ground_truth"):
+            raise ValueError(f"pae_input must be 'apr_estimate' or 'ground_truth', got {self.pae_input!r}")
+
+    def model_config(self, num_scenes: int, d_model: int) -> PAEConfig:
+        return PAEConfig(num_scenes=num_scenes, d_model=d_model, num_freqs=self.num_freqs)
+
+
+@dataclass(frozen=True)
+class PerturbationConfig:
+    """Reference poses of perturbed pairs: "fit" = noise fitted to the APR's errors on the training
+    images (times fit_scale: training-set errors understate test errors), "fixed" = `fixed`."""
+
+    source: Literal["fit", "fixed"] = "fit"
+    fit_scale: float = 1.5
+    fixed: Perturbation = Perturbation()
+
+    def __post_init__(self) -> None:
+        if self.source not in ("fit", "fixed"):
+            raise ValueError(f"perturbation source must be 'fit' or 'fixed', got {self.source!r}")
+
+
+@dataclass(frozen=True)
+class RPRStage:
+    """PAE-based RPR (models.pae_rpr.PAERPR): query a, encoded pose b, target relative_pose(a -> b).
+
+    pairs: "camnet" (overlap pairs, reference pose = GT of b), "perturbed" (b = perturbed GT of a,
+    `perturbed_per_image` fresh draws per training image each epoch) or "both".
+    finetune_pae: train the PAE inside the RPR too (else frozen). flip_probability: swap a and b of a
+    CamNet pair (the reference's augmentation). model.visual_encoder "shared": the frozen APR's cached
+    latents are the image latents; "paper": a copy of the APR is fine-tuned on images.
+    """
+
+    optim: OptimConfig = OptimConfig()
+    model: PAERPRConfig = PAERPRConfig()
+    pairs: Literal["camnet", "perturbed", "both"] = "camnet"
+    camnet: CamNetPairsConfig = CamNetPairsConfig()
+    perturbation: PerturbationConfig = PerturbationConfig()
+    perturbed_per_image: int = 1
+    flip_probability: float = 0.5
+    finetune_pae: bool = True
+    s_x: float = 0.0
+    s_q: float = -3.0
+    eval_iterations: int = 3
+
+    def __post_init__(self) -> None:
+        if self.pairs not in ("camnet", "perturbed", "both"):
+            raise ValueError(f"pairs must be 'camnet', 'perturbed' or 'both', got {self.pairs!r}")
+
+
+@dataclass(frozen=True)
+class BaselineStage:
+    """Image-based RPR and concat PAE-RPR on CamNet pairs (reference: batch 32, lr 1e-3, StepLR 10,
+    30 epochs; the paper trains 20 epochs with the PAE frozen). At test time the reference frame
+    is the training frame whose pose is nearest the APR estimate; one regression, applied once."""
+
+    optim: OptimConfig = OptimConfig(batch_size=32, lr=1e-3, epochs=20)
+    image_rpr: ImageRPRConfig = ImageRPRConfig()
+    concat_pae_rpr: ConcatPAERPRConfig = ConcatPAERPRConfig()
+    camnet: CamNetPairsConfig = CamNetPairsConfig()
+    flip_probability: float = 0.5
+    s_x: float = 0.0
+    s_q: float = -3.0
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Every stage's recipe. image: network input of every stage (train and test transforms).
+    eval_batch_size: inference batch for caches and evaluation. num_threads: torch CPU threads."""
+
+    name: str
+    image: ImageConfig = ImageConfig()
+    apr: APRStage = APRStage()
+    pae: PAEStage = PAEStage()
+    rpr: RPRStage = RPRStage()
+    baselines: BaselineStage = BaselineStage()
+    seed: int = 0
+    num_threads: int = 2
+    eval_batch_size: int = 32
+
+
+PAPER = Profile(
+    name="paper",
+    image=ImageConfig(resize=256, crop=224),
+    apr=APRStage(optim=OptimConfig(), layers=6),
+    pae=PAEStage(optim=OptimConfig()),
+    rpr=RPRStage(optim=OptimConfig(), model=PAERPRConfig(num_layers=2, visual_encoder="paper"), pairs="camnet",
+                 finetune_pae=True),
+    baselines=BaselineStage(),
+)
+
+CPU = Profile(
+    name="cpu",
+    image=ImageConfig(resize=144, crop=128),
+    apr=APRStage(optim=OptimConfig(batch_size=16, epochs=4, lr=2e-4, lr_step_epochs=3), layers=2),
+    pae=PAEStage(optim=OptimConfig(batch_size=64, epochs=40, lr=1e-3, lr_step_epochs=30)),
+    rpr=RPRStage(
+        optim=OptimConfig(batch_size=64, epochs=6, lr=1e-4, lr_step_epochs=4, max_steps_per_epoch=600),
+        model=PAERPRConfig(num_layers=2, visual_encoder="shared"),
+        pairs="both",
+        camnet=CamNetPairsConfig(grid_cols=32, grid_rows=24),
+        finetune_pae=False,
+    ),
+    baselines=BaselineStage(
+        optim=OptimConfig(batch_size=16, lr=1e-3, epochs=1, max_steps_per_epoch=150),
+        camnet=CamNetPairsConfig(grid_cols=32, grid_rows=24),
+    ),
+)
+
+SMOKE = Profile(
+    name="smoke",
+    image=ImageConfig(resize=64, crop=56),
+    apr=APRStage(optim=OptimConfig(batch_size=4, epochs=3, lr=3e-4, lr_step_epochs=10, max_steps_per_epoch=6),
+                 layers=1, dropout=0.0),
+    pae=PAEStage(optim=OptimConfig(batch_size=16, epochs=30, lr=3e-3, lr_step_epochs=100)),
+    rpr=RPRStage(
+        optim=OptimConfig(batch_size=16, epochs=3, lr=3e-4, lr_step_epochs=10, max_steps_per_epoch=8),
+        model=PAERPRConfig(num_layers=1, dim_feedforward=256, dropout=0.0, visual_encoder="shared"),
+        pairs="both",
+        camnet=CamNetPairsConfig(grid_cols=16, grid_rows=12),
+        finetune_pae=False,
+    ),
+    baselines=BaselineStage(
+        optim=OptimConfig(batch_size=4, lr=1e-3, epochs=2, max_steps_per_epoch=4),
+        camnet=CamNetPairsConfig(grid_cols=16, grid_rows=12),
+    ),
+    eval_batch_size=16,
+    # One thread: the tests share a 2-core machine, where two spinning OpenMP threads can stall.
+    num_threads=1,
+)
+
+PROFILES = {p.name: p for p in (SMOKE, CPU, PAPER)}
+
+
+def get_profile(name: str, **overrides) -> Profile:
+    """A named profile, optionally with top-level fields replaced (e.g. seed)."""
+    if name not in PROFILES:
+        raise KeyError(f"unknown profile {name!r}; choose one of {sorted(PROFILES)}")
+    return dataclasses.replace(PROFILES[name], **overrides)

@@ -1,0 +1,95 @@
+"""``larpose train apr``: the multi-scene MS-Transformer APR (reference MST ``main.py``).
+
+Loss: CameraPoseLoss (learnable s_x, s_q) on the pose decoded from the ground-truth scene's latents,
+plus the scene NLL. Train transform with augmentation; evaluated on the test split with the argmax
+scene. Writes RUN_DIR/apr.pt and RUN_DIR/apr_metrics.json.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models.losses import CameraPoseLoss, scene_nll_loss
+from models.ms_transformer import MSTransformer, MSTransformerConfig
+from training.checkpoint import load_checkpoint
+from training.datasets import FrameImages, epoch_batches, load_dataset
+from training.evaluate import headline, localize_frames, score
+from training.loop import (
+    existing_final,
+    finish_stage,
+    run_epochs,
+    stage_header,
+    torch_threads,
+    train_config,
+)
+from training.profiles import Profile
+
+log = logging.getLogger(__name__)
+NAME = "apr"
+
+
+def load_apr(path: Path) -> MSTransformer:
+    """The APR of a finished checkpoint, in eval mode, without loading ImageNet weights first."""
+    ckpt = load_checkpoint(path, "apr")
+    config = MSTransformerConfig(**dict(ckpt["model_config"], pretrained_backbone=False))
+    model = MSTransformer(config)
+    model.load_state_dict(ckpt["state_dict"])
+    return model.eval()
+
+
+def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset: float | None = None,
+         overwrite: bool = False) -> Path:
+    data_dir, run_dir = Path(data_dir), Path(run_dir)
+    kept = existing_final(run_dir, NAME, overwrite)
+    if kept is not None:
+        return kept
+    with torch_threads(profile.num_threads):
+        return _train(profile, data_dir, run_dir, subset)
+
+
+def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None) -> Path:
+    start = time.perf_counter()
+    torch.manual_seed(profile.seed)
+    stage = profile.apr
+    scene_list, train, test = load_dataset(data_dir, subset, profile.seed)
+    config = stage.model_config(len(scene_list))
+    model = MSTransformer(config)
+    loss = CameraPoseLoss(learnable=True, s_x=stage.s_x, s_q=stage.s_q)
+    images = FrameImages(data_dir, train.labels, profile.image, profile.seed)
+    poses = torch.from_numpy(train.poses)
+    scenes = torch.from_numpy(train.scene_ids)
+
+    def batches(epoch: int) -> list[np.ndarray]:
+        return epoch_batches(len(train), stage.optim.batch_size, profile.seed, epoch, stage.optim.max_steps_per_epoch)
+
+    def step(rows: np.ndarray, epoch: int) -> dict[str, torch.Tensor]:
+        out = model(images.train_batch(rows, epoch), scenes[rows])
+        pose_loss, l_x, l_q = loss(out.pose, poses[rows])
+        nll = scene_nll_loss(out.scene_logp, scenes[rows])
+        return {"loss": pose_loss + stage.scene_loss_weight * nll, "pose_loss": pose_loss, "l_x": l_x, "l_q": l_q,
+                "scene_nll": nll}
+
+    result = run_epochs(
+        name=NAME,
+        last_path=run_dir / f"{NAME}_last.pt",
+        header=stage_header("apr", config, scene_list, data_dir, train_config(profile, NAME, subset)),
+        model=model,
+        loss_module=loss,
+        train_modules=[model, loss],
+        params=list(model.parameters()) + list(loss.parameters()),
+        optim=stage.optim,
+        seed=profile.seed,
+        batches=batches,
+        step=step,
+    )
+    test_images = FrameImages(data_dir, test.labels, profile.image)
+    estimates = localize_frames(model, None, test_images, np.arange(len(test)), 0, profile.eval_batch_size,
+                                desc="apr test")
+    metrics = {"test": score(estimates, test, scene_list)}
+    log.info("apr test: mean of medians %.3f m, %.2f deg", *headline(metrics["test"])["apr"])
+    return finish_stage(run_dir, NAME, result, metrics, time.perf_counter() - start)

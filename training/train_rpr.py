@@ -1,0 +1,184 @@
+"""``larpose train rpr``: the PAE-based RPR (reference ``main_iapr.py``, research notes §3.2).
+
+Per training pair: query image a, encoded pose = b's pose (GT of b for CamNet pairs, the perturbed
+pose for perturbed pairs), scene = a's ground-truth scene, target = relative_pose(a -> b), loss
+CameraPoseLoss(s_x, s_q).
+
+- ``visual_encoder="shared"``: the APR is frozen, so the query's image latents are the cached APR
+  latents of the training images (test transform; the ground-truth scene's, as the reference selects
+  with the GT scene in training) and the RPR transformer (+ the PAE if ``finetune_pae``) trains on
+  them: no image is decoded during training.
+- ``visual_encoder="paper"``: the RPR owns a copy of the APR, fine-tuned jointly on augmented images.
+
+Evaluated with ``training.evaluate.localize_frames``: the APR alone, then 1..eval_iterations
+refinements. Writes RUN_DIR/rpr.pt (kind "pae_rpr") and RUN_DIR/rpr_metrics.json.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models.losses import CameraPoseLoss
+from models.ms_transformer import MSTransformerConfig
+from models.pae_rpr import PAERPR, PAERPRConfig
+from models.pose_autoencoder import PAEConfig
+from training.checkpoint import load_checkpoint
+from training.datasets import FrameImages, Split, epoch_batches, load_dataset
+from training.evaluate import headline, localize_frames, score
+from training.loop import (
+    existing_final,
+    finish_stage,
+    parent_record,
+    run_epochs,
+    stage_header,
+    torch_threads,
+    train_config,
+)
+from training.pairs import (
+    Pairs,
+    Perturbation,
+    camnet_pairs_file,
+    concat_pairs,
+    fit_perturbation,
+    flip_pairs,
+    load_or_make_camnet_pairs,
+    perturbed_pairs,
+)
+from training.profiles import PerturbationConfig, Profile
+from training.train_apr import load_apr
+from training.train_pae import apr_latents, load_pae
+
+log = logging.getLogger(__name__)
+NAME = "rpr"
+
+
+def perturbation_for(config: PerturbationConfig, latents: dict[str, np.ndarray], train: Split) -> Perturbation:
+    """The noise of perturbed pairs: fitted to the APR's training-image errors (times fit_scale) or fixed."""
+    if config.source == "fixed":
+        return config.fixed
+    fitted = fit_perturbation(latents["pose_pred"][:, :3], latents["pose_pred"][:, 3:], train.labels.t, train.labels.q,
+                              scale_range=config.fixed.scale_range)
+    return Perturbation(
+        position_std_m=tuple(config.fit_scale * v for v in fitted.position_std_m),
+        rotation_rms_deg=config.fit_scale * fitted.rotation_rms_deg,
+        scale_range=fitted.scale_range,
+    )
+
+
+def load_rpr(path: Path) -> PAERPR:
+    """The PAE-based RPR of a finished checkpoint, in eval mode."""
+    ckpt = load_checkpoint(path, "pae_rpr")
+    components = ckpt["components"]
+    apr_config = components.get("visual_encoder")
+    rpr = PAERPR.build(
+        PAERPRConfig(**ckpt["model_config"]),
+        PAEConfig(**components["pae"]),
+        MSTransformerConfig(**dict(apr_config, pretrained_backbone=False)) if apr_config else None,
+    )
+    rpr.load_state_dict(ckpt["state_dict"])
+    return rpr.eval()
+
+
+def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset: float | None = None,
+         overwrite: bool = False) -> Path:
+    data_dir, run_dir = Path(data_dir), Path(run_dir)
+    kept = existing_final(run_dir, NAME, overwrite, parents=("apr", "pae"))
+    if kept is not None:
+        return kept
+    with torch_threads(profile.num_threads):
+        return _train(profile, data_dir, run_dir, subset)
+
+
+def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None) -> Path:
+    start = time.perf_counter()
+    stage = profile.rpr
+    scene_list, train, test = load_dataset(data_dir, subset, profile.seed)
+    parents = parent_record(run_dir, "apr", "pae", data_dir=data_dir, scene_list=scene_list)
+    apr = load_apr(run_dir / "apr.pt")
+    for p in apr.parameters():
+        p.requires_grad_(False)
+    latents = {k: torch.from_numpy(v) for k, v in apr_latents(run_dir, "train", apr, data_dir, train, profile).items()}
+
+    camnet = None
+    pairs_file = None
+    if stage.pairs in ("camnet", "both"):
+        pairs_file = camnet_pairs_file(run_dir / "pairs", stage.camnet, profile.seed, train.labels)
+        camnet = load_or_make_camnet_pairs(pairs_file, data_dir, train.labels, scene_list, stage.camnet, profile.seed)
+        log.info("rpr: %d CamNet pairs (%s)", len(camnet), pairs_file)
+        if len(camnet) == 0 and stage.pairs == "camnet":
+            raise ValueError(f"no CamNet pair passed the overlap rule ({pairs_file}); use pairs 'perturbed' or 'both'")
+    perturbation = None
+    if stage.pairs in ("perturbed", "both"):
+        perturbation = perturbation_for(stage.perturbation, {k: v.numpy() for k, v in latents.items()}, train)
+        log.info("rpr: perturbed pairs with %s", perturbation)
+
+    torch.manual_seed(profile.seed)
+    visual_encoder = load_apr(run_dir / "apr.pt") if stage.model.visual_encoder == "paper" else None
+    rpr = PAERPR(stage.model, load_pae(run_dir / "pae.pt"), visual_encoder)
+    for p in rpr.pae.parameters():
+        p.requires_grad_(stage.finetune_pae)
+    loss = CameraPoseLoss(learnable=True, s_x=stage.s_x, s_q=stage.s_q)
+    images = FrameImages(data_dir, train.labels, profile.image, profile.seed)
+
+    def epoch_pairs(epoch: int) -> Pairs:
+        rng = np.random.default_rng([profile.seed, epoch, 11])
+        parts = []
+        if camnet is not None and len(camnet):
+            parts.append(flip_pairs(camnet, rng.random(len(camnet)) < stage.flip_probability))
+        if perturbation is not None:
+            rows = np.tile(np.arange(len(train)), stage.perturbed_per_image)
+            parts.append(perturbed_pairs(train.labels, train.scene_ids, rows, perturbation, rng))
+        return concat_pairs(parts)
+
+    def batches(epoch: int) -> list[Pairs]:
+        pairs = epoch_pairs(epoch)
+        order = epoch_batches(len(pairs), stage.optim.batch_size, profile.seed, epoch, stage.optim.max_steps_per_epoch)
+        return [pairs.select(rows) for rows in order]
+
+    def step(batch: Pairs, epoch: int) -> dict[str, torch.Tensor]:
+        pose_b = torch.from_numpy(batch.pose_b).float()
+        scene = torch.from_numpy(batch.scene_id)
+        if stage.model.visual_encoder == "shared":
+            a = torch.from_numpy(batch.index_a)
+            rel = rpr(pose_b, scene, latents=(latents["z_x_gt"][a], latents["z_q_gt"][a]))
+        else:
+            rel = rpr(pose_b, scene, img_b3hw=images.train_batch(batch.index_a, epoch))
+        total, l_x, l_q = loss(rel, torch.from_numpy(batch.rel).float())
+        return {"loss": total, "l_x": l_x, "l_q": l_q}
+
+    components = {"pae": dataclasses.asdict(rpr.pae.config),
+                  "visual_encoder": dataclasses.asdict(visual_encoder.config) if visual_encoder is not None else None}
+    header = stage_header(
+        "pae_rpr", stage.model, scene_list, data_dir, train_config(profile, NAME, subset), parents=parents,
+        components=components,
+        perturbation=dataclasses.asdict(perturbation) if perturbation is not None else None,
+        pairs_file=pairs_file.name if pairs_file is not None else None,
+    )
+    result = run_epochs(
+        name=NAME,
+        last_path=run_dir / f"{NAME}_last.pt",
+        header=header,
+        model=rpr,
+        loss_module=loss,
+        train_modules=[rpr],
+        params=[p for p in rpr.parameters() if p.requires_grad] + list(loss.parameters()),
+        optim=stage.optim,
+        seed=profile.seed,
+        batches=batches,
+        step=step,
+    )
+    test_images = FrameImages(data_dir, test.labels, profile.image)
+    estimates = localize_frames(apr, rpr, test_images, np.arange(len(test)), stage.eval_iterations,
+                                profile.eval_batch_size, desc="rpr test")
+    metrics = {"test": score(estimates, test, scene_list),
+               "pairs": {"camnet": len(camnet) if camnet is not None else 0,
+                         "perturbed_per_epoch": len(train) * stage.perturbed_per_image if perturbation else 0}}
+    for name, (pos, rot) in headline(metrics["test"]).items():
+        log.info("rpr test, %s: mean of medians %.3f m, %.2f deg", name, pos, rot)
+    return finish_stage(run_dir, NAME, result, metrics, time.perf_counter() - start)
