@@ -18,8 +18,6 @@ from larpose.errors import LarposeError
 COMMAND_MODULES = (
     "larpose.data.cli",
     "training.cli",
-    "export.cli",
-    "service.cli",
 )
 
 
