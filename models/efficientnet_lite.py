@@ -118,10 +118,12 @@ class EfficientNetLite0(nn.Module):
         self._init_weights()
 
     def _init_weights(self) -> None:
-        """As the efficientnet_pytorch / timm EfficientNets: He-normal (fan out) convs, unit BN, uniform FC."""
+        """As timm's EfficientNets: He-normal convs (fan out per group), unit BN, uniform FC."""
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out")
+                # fan-out per group, so depthwise convs are not initialised ~k*k*C times too small
+                fan_out = m.kernel_size[0] * m.kernel_size[1] * m.out_channels // m.groups
+                nn.init.normal_(m.weight, 0.0, (2.0 / fan_out) ** 0.5)
             elif isinstance(m, nn.BatchNorm2d):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)

@@ -127,3 +127,12 @@ def test_convention_weights_expect_mean_std_one_half(lite0_imagenet):
             var = lite0_imagenet.stem.conv(_normalise(x, mean, std)).var(dim=(0, 2, 3))
         log_ratio[name] = abs(float((var / lite0_imagenet.stem.bn.running_var).median().log()))
     assert log_ratio["half"] < 0.6 < 1.0 < log_ratio["imagenet"]
+
+
+def test_random_init_keeps_activations_alive():
+    """Depthwise convs use fan-out per group; a plain fan-out init shrinks the signal to ~1e-9 by stride 32."""
+    torch.manual_seed(0)
+    model = EfficientNetLite0().eval()
+    with torch.no_grad():
+        out = model.forward_features(torch.randn(2, 3, 64, 64), ("reduction_5",))["reduction_5"]
+    assert 0.1 < float(out.std()) < 10.0
