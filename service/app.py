@@ -1,0 +1,90 @@
+"""The FastAPI application factory. Nothing is built at import time: no app, no session.
+
+``create_app(settings)`` returns an app whose lifespan loads the bundle (checksums verified;
+a missing or corrupt bundle stops start-up with an error naming the file), creates the
+onnxruntime sessions, warms the pipeline up, and only then reports ready. Each uvicorn worker
+calls the factory after its fork, so sessions are never shared across processes.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+import anyio
+from fastapi import FastAPI
+
+import larpose
+from larpose.errors import LarposeError
+from service.middleware import BodySizeLimitMiddleware, MetricsMiddleware, RequestIdMiddleware
+from service.pipeline import Localizer
+from service.problems import install_problem_handlers
+from service.routers import benchmark, health, localize, metrics, model
+from service.settings import Settings
+from service.state import InferenceGate, ServiceState
+from service.telemetry import ServiceMetrics
+
+log = logging.getLogger(__name__)
+
+
+def _lifespan(settings: Settings):
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[dict[str, Any]]:
+        threads = settings.intra_op_threads()
+        log.info("loading bundle %s (%d onnxruntime threads per session)", settings.bundle_dir, threads)
+        try:
+            localizer = await anyio.to_thread.run_sync(Localizer.from_bundle, settings.bundle_dir, threads)
+        except LarposeError as exc:
+            log.error("refusing to start: %s", exc)
+            raise
+        service = ServiceState(
+            settings=settings,
+            localizer=localizer,
+            metrics=ServiceMetrics(),
+            gate=InferenceGate(settings.inference_concurrency + settings.max_queued),
+            limiter=anyio.CapacityLimiter(settings.inference_concurrency),
+        )
+        manifest = localizer.manifest
+        service.metrics.bundle.info({"bundle_id": manifest.bundle_id, "visual_encoder": manifest.visual_encoder,
+                                     "scenes": str(len(manifest.scenes))})
+        await anyio.to_thread.run_sync(localizer.warm_up, settings.warmup_runs, service.default_iterations)
+        if not settings.is_loopback() and settings.benchmark_token is None:
+            log.warning("listening on %s without LARPOSE_BENCHMARK_TOKEN: /v1/benchmark is disabled", settings.host)
+        service.ready = True
+        log.info("ready: bundle %s, scenes %s", manifest.bundle_id, ", ".join(manifest.scenes))
+        try:
+            yield {"service": service}
+        finally:
+            service.ready = False
+
+    return lifespan
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The service app for `settings` (default: ``Settings()`` from the environment)."""
+    settings = settings if settings is not None else Settings()
+    app = FastAPI(
+        title="larpose",
+        version=larpose.__version__,
+        summary="Camera re-localization: absolute pose regression refined by a PAE-based relative pose regressor.",
+        description=(
+            "Poses are camera-to-world: `position_m` is the camera centre in the scene's world frame in metres, "
+            "`quaternion_wxyz` the camera-to-world rotation (w first, w >= 0). Errors are RFC 9457 "
+            "`application/problem+json` documents with a stable `code`."
+        ),
+        lifespan=_lifespan(settings),
+    )
+    install_problem_handlers(app)
+    app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(MetricsMiddleware)
+    app.add_middleware(RequestIdMiddleware)
+    for router in (localize.router, benchmark.router, health.router, model.router, metrics.router):
+        app.include_router(router)
+    return app
+
+
+def create_app_from_env() -> FastAPI:
+    """uvicorn factory (``--factory service.app:create_app_from_env``): Settings from LARPOSE_* env."""
+    return create_app(Settings())

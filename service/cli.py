@@ -1,0 +1,76 @@
+"""`larpose serve`: run the HTTP service under uvicorn (torch-free).
+
+Flags override the ``LARPOSE_*`` environment, which overrides the defaults of
+``service.settings.Settings``. The flags are handed to the workers as ``LARPOSE_*`` variables:
+uvicorn runs in factory mode (``service.app:create_app_from_env``), so each worker process builds
+its own app, and its own onnxruntime sessions, after it starts. The benchmark token is read from
+``LARPOSE_BENCHMARK_TOKEN`` only (a flag would show in the process list).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+from pathlib import Path
+
+from larpose.errors import MissingExtraError
+
+_FLAGS = (
+    # (flag, Settings field, type, help)
+    ("--bundle", "bundle_dir", Path, "model bundle folder (default: the committed service/default_bundle)"),
+    ("--host", "host", str, "interface to listen on (default 127.0.0.1; 0.0.0.0 for all)"),
+    ("--port", "port", int, "TCP port (default 8000)"),
+    ("--workers", "workers", int, "uvicorn worker processes (default 1)"),
+    ("--threads", "threads", int, "onnxruntime intra-op threads per session (default: physical cores // workers)"),
+    ("--max-body-bytes", "max_body_bytes", int, "largest request body in bytes (default 10 MiB)"),
+    ("--max-image-pixels", "max_image_pixels", int, "largest image, width * height (default 40,000,000)"),
+    ("--max-iterations", "max_iterations", int, "cap on refinement steps per request (default: the bundle's)"),
+    ("--inference-concurrency", "inference_concurrency", int, "requests inferring at once per worker (default 1)"),
+    ("--max-queued", "max_queued", int, "requests waiting for a slot before 503 (default 2)"),
+    ("--warmup-runs", "warmup_runs", int, "pipeline runs before reporting ready (default 2)"),
+    ("--benchmark-max-repeats", "benchmark_max_repeats", int, "largest repeats per benchmark call (default 200)"),
+)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    serve = subparsers.add_parser(
+        "serve",
+        help="serve the re-localization HTTP API (FastAPI + onnxruntime, no torch)",
+        description="Serve POST /v1/localize and friends. Every flag can also be set as LARPOSE_<FIELD>, "
+        "e.g. LARPOSE_PORT=9000; flags win.",
+    )
+    for flag, field, kind, text in _FLAGS:
+        serve.add_argument(flag, dest=field, type=kind, default=None, help=f"{text}; env LARPOSE_{field.upper()}")
+    serve.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"),
+                       help="uvicorn log level")
+    serve.set_defaults(handler=_serve)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    for module in ("fastapi", "uvicorn", "onnxruntime", "pydantic_settings", "multipart", "prometheus_client",
+                   "psutil"):
+        if importlib.util.find_spec(module) is None:
+            raise MissingExtraError("serve", module)
+    import uvicorn
+
+    from larpose.bundle import load_manifest
+    from service.settings import Settings
+
+    overrides = {field: getattr(args, field) for _, field, _, _ in _FLAGS if getattr(args, field) is not None}
+    settings = Settings(**overrides)
+    # Fail here with one clear line (naming the file) rather than in every worker's lifespan;
+    # each worker verifies the checksums again when it loads the sessions.
+    load_manifest(settings.bundle_dir, verify=True)
+    for field, value in overrides.items():
+        os.environ[f"LARPOSE_{field.upper()}"] = str(value)
+    uvicorn.run(
+        "service.app:create_app_from_env",
+        factory=True,
+        host=settings.host,
+        port=settings.port,
+        workers=settings.workers,
+        log_level=args.log_level,
+        timeout_graceful_shutdown=30,
+    )
+    return 0

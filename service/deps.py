@@ -1,0 +1,98 @@
+"""Dependencies as typed aliases: a route names what it needs in its signature."""
+
+from __future__ import annotations
+
+import hmac
+from typing import Annotated
+
+from fastapi import Depends, Query, Request
+
+from service.pipeline import Localizer
+from service.problems import ProblemError
+from service.settings import Settings
+from service.state import ServiceState
+
+
+def get_service(request: Request) -> ServiceState:
+    """The lifespan's ServiceState (``state["service"]``)."""
+    return request.state.service
+
+
+ServiceDep = Annotated[ServiceState, Depends(get_service)]
+
+
+def get_settings(service: ServiceDep) -> Settings:
+    return service.settings
+
+
+def get_localizer(service: ServiceDep) -> Localizer:
+    return service.localizer
+
+
+def get_request_id(request: Request) -> str:
+    return request.state.request_id
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+LocalizerDep = Annotated[Localizer, Depends(get_localizer)]
+RequestIdDep = Annotated[str, Depends(get_request_id)]
+
+
+def require_benchmark_access(request: Request, settings: SettingsDep) -> None:
+    """With LARPOSE_BENCHMARK_TOKEN set, require ``Authorization: Bearer <token>``; without it,
+    allow the benchmark only when the server listens on loopback."""
+    token = settings.benchmark_token
+    if token is None:
+        if settings.is_loopback():
+            return
+        raise ProblemError(
+            "benchmark_disabled",
+            f"the server listens on {settings.host}, beyond loopback: set LARPOSE_BENCHMARK_TOKEN to enable it",
+        )
+    scheme, _, sent = request.headers.get("authorization", "").partition(" ")
+    if scheme.lower() != "bearer" or not hmac.compare_digest(sent.strip().encode(), token.get_secret_value().encode()):
+        raise ProblemError("unauthorized", "send Authorization: Bearer <LARPOSE_BENCHMARK_TOKEN>",
+                           headers={"WWW-Authenticate": "Bearer"})
+
+
+BenchmarkAccess = Depends(require_benchmark_access)
+
+
+def resolve_iterations(
+    service: ServiceDep,
+    iterations: Annotated[
+        int | None,
+        Query(ge=0, description="refinement steps: 0 = APR only; default and maximum from the bundle (GET /v1/model)"),
+    ] = None,
+) -> int:
+    """The requested iteration count, or the bundle's default; 422 iterations_out_of_range above the cap."""
+    if iterations is None:
+        return service.default_iterations
+    check_iterations(service, iterations)
+    return iterations
+
+
+def check_iterations(service: ServiceState, iterations: int) -> None:
+    if not 0 <= iterations <= service.max_iterations:
+        raise ProblemError(
+            "iterations_out_of_range", f"iterations must be between 0 and {service.max_iterations}, got {iterations}"
+        )
+
+
+def resolve_scene(
+    service: ServiceDep,
+    scene: Annotated[
+        str | None,
+        Query(min_length=1, max_length=128, description="scene name to use instead of the APR's classification"),
+    ] = None,
+) -> str | None:
+    """The requested scene name, checked against the bundle; 422 unknown_scene otherwise."""
+    if scene is not None and scene not in service.localizer.scenes:
+        raise ProblemError(
+            "unknown_scene", f"unknown scene {scene!r}; known scenes: {', '.join(service.localizer.scenes)}"
+        )
+    return scene
+
+
+IterationsParam = Annotated[int, Depends(resolve_iterations)]
+SceneParam = Annotated[str | None, Depends(resolve_scene)]

@@ -1,0 +1,230 @@
+"""The torch-free inference pipeline: a bundle's ONNX graphs under onnxruntime.
+
+Per request (the bundle contract): preprocess -> ``apr`` -> scene = argmax(scene_logp) or the
+requested one -> initial pose = pose_all[scene]; image latents = latent_*_all[scene] ("shared")
+or ``image_encoder`` outputs[scene] ("paper", run once per request, only when refining) ->
+N times ``refine_step(latents, pose, scene)`` -> final pose. The image is encoded once; each
+iteration runs only the small refine graph.
+
+Session options (one session per graph, created once, after any worker fork):
+``intra_op_num_threads`` = the caller's count (Settings: physical cores // workers), because the
+default pins one thread per physical core of the host and several workers would oversubscribe;
+``inter_op_num_threads`` = 1 and ``ORT_SEQUENTIAL`` (the graphs are chains, parallel mode only
+adds threads); ``ORT_ENABLE_ALL`` graph optimisations; thread spinning off, so idle pools do not
+burn the cores other workers and requests need; ``CPUExecutionProvider`` named explicitly.
+Shapes are static (batch 1, crop_size square), so the memory arena stays flat.
+
+``InferenceSession.run`` is thread-safe and releases the GIL; a Localizer keeps no per-request
+state, so one instance serves concurrent threads.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+from PIL import Image
+
+from larpose.bundle import GRAPH_IO, BundleManifest, GraphSpec, load_manifest
+from larpose.errors import BundleError
+from larpose.preprocess import preprocess_image
+
+_ORT_DTYPES = {"float32": "tensor(float)", "int64": "tensor(int64)"}
+
+
+@dataclass(frozen=True)
+class Pose:
+    """position_m: (3,) camera centre, world frame, metres. quaternion_wxyz: (4,) camera-to-world."""
+
+    position_m: tuple[float, float, float]
+    quaternion_wxyz: tuple[float, float, float, float]
+
+    @classmethod
+    def from_vector(cls, pose_7: np.ndarray) -> Pose:
+        values = [float(v) for v in pose_7]
+        return cls(tuple(values[:3]), tuple(values[3:]))
+
+
+@dataclass(frozen=True)
+class RefineStep:
+    """One refinement iteration: the pose it produced and the raw relative pose it predicted."""
+
+    pose: Pose
+    rel_pose: Pose
+    """From the query camera to the input pose: t_rel (world frame, m), q_rel (w first, raw)."""
+
+
+@dataclass
+class StageTimings:
+    """Wall-clock milliseconds per stage of one request; decode is measured by the caller."""
+
+    preprocess_ms: float = 0.0
+    apr_ms: float = 0.0
+    image_encode_ms: float | None = None
+    """Only in "paper" mode, and only when at least one iteration runs."""
+    refine_ms: list[float] = field(default_factory=list)
+    """One entry per iteration."""
+    total_ms: float = 0.0
+    """From the start of preprocessing to the end of the last iteration."""
+
+
+@dataclass
+class LocalizationResult:
+    pose: Pose
+    """Final pose: after `iterations` refinement steps (the APR pose when iterations == 0)."""
+    apr_pose: Pose
+    scene_id: int
+    scene_name: str
+    scene_confidence: float
+    """exp(scene_logp[scene_id]): the APR's probability of the scene used."""
+    scene_source: str
+    """'classified' (argmax of the APR) or 'requested' (given by the caller)."""
+    iterations: int
+    trace: list[RefineStep] | None
+    timings: StageTimings
+
+
+def session_options(threads: int) -> ort.SessionOptions:
+    """The documented CPU session options (see the module docstring)."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    options.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    return options
+
+
+def _check_signature(path: Path, name: str, spec: GraphSpec, session: ort.InferenceSession) -> None:
+    """The session's inputs and outputs must be the contract's and match the manifest's specs."""
+    want_in, want_out = GRAPH_IO[name]
+    have_in = tuple(i.name for i in session.get_inputs())
+    have_out = tuple(o.name for o in session.get_outputs())
+    if set(have_in) != set(want_in) or set(have_out) != set(want_out):
+        raise BundleError(path, f"graph has inputs {have_in} and outputs {have_out}; the contract needs "
+                                f"inputs {want_in} and outputs {want_out}")
+    declared = {t.name: t for t in spec.inputs + spec.outputs}
+    for arg in list(session.get_inputs()) + list(session.get_outputs()):
+        if arg.name not in declared:
+            continue
+        tensor = declared[arg.name]
+        static = [d if isinstance(d, int) else None for d in tensor.shape]
+        actual = [d if isinstance(d, int) else None for d in arg.shape]
+        if _ORT_DTYPES[tensor.dtype] != arg.type or static != actual:
+            raise BundleError(path, f"tensor {arg.name!r} is {arg.type} {arg.shape} in the graph but "
+                                    f"{tensor.dtype} {tensor.shape} in the manifest")
+
+
+class Localizer:
+    """A bundle's graphs loaded into onnxruntime sessions; `localize` runs one image."""
+
+    def __init__(self, bundle_dir: str | Path, manifest: BundleManifest, threads: int):
+        self.bundle_dir = Path(bundle_dir)
+        self.manifest = manifest
+        self.threads = threads
+        self.bundle_bytes = sum((self.bundle_dir / f).stat().st_size for f in manifest.files())
+        options = session_options(threads)
+        self._sessions: dict[str, ort.InferenceSession] = {}
+        for name, spec in manifest.graphs.items():
+            path = self.bundle_dir / spec.file
+            try:
+                session = ort.InferenceSession(str(path), sess_options=options,
+                                               providers=["CPUExecutionProvider"])
+            except Exception as exc:  # onnxruntime raises several private exception types
+                raise BundleError(path, f"onnxruntime cannot load the graph: {exc}") from None
+            _check_signature(path, name, spec, session)
+            self._sessions[name] = session
+        crop = manifest.preprocess.crop_size
+        image_shape = [d.shape for d in manifest.graphs["apr"].inputs if d.name == "image"][0]
+        if image_shape[1:] != [3, crop, crop]:
+            raise BundleError(self.bundle_dir / manifest.graphs["apr"].file,
+                              f"image input {image_shape} does not match crop_size {crop}")
+
+    @classmethod
+    def from_bundle(cls, bundle_dir: str | Path, threads: int, verify: bool = True) -> Localizer:
+        """Validate the bundle (checksums too, with `verify`) and create its sessions."""
+        return cls(bundle_dir, load_manifest(bundle_dir, verify=verify), threads)
+
+    @property
+    def scenes(self) -> list[str]:
+        return self.manifest.scenes
+
+    def localize(
+        self,
+        image: Image.Image | np.ndarray,
+        iterations: int,
+        scene: str | None = None,
+        trace: bool = False,
+    ) -> LocalizationResult:
+        """Pose of the camera that took `image` (8-bit RGB, PIL or uint8 (H, W, 3) array).
+
+        `iterations`: refinement steps, 0 <= iterations <= manifest.max_iterations.
+        `scene`: a scene name to use instead of the APR's classification (ValueError if unknown).
+        `trace`: keep every iteration's pose and relative pose.
+        """
+        if not 0 <= iterations <= self.manifest.max_iterations:
+            raise ValueError(f"iterations must be in [0, {self.manifest.max_iterations}], got {iterations}")
+        requested_id = None if scene is None else self.manifest.scene_id(scene)
+        if isinstance(image, np.ndarray):
+            if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+                raise ValueError(f"an image array must be uint8 (H, W, 3), got {image.dtype} {image.shape}")
+            image = Image.fromarray(image)
+        timings = StageTimings()
+        start = time.perf_counter()
+
+        x_b3hw = preprocess_image(image, self.manifest.preprocess)[None]
+        after_pre = time.perf_counter()
+        timings.preprocess_ms = (after_pre - start) * 1e3
+
+        scene_logp, pose_all, latent_x_all, latent_q_all = self._sessions["apr"].run(
+            list(GRAPH_IO["apr"][1]), {"image": x_b3hw}
+        )
+        after_apr = time.perf_counter()
+        timings.apr_ms = (after_apr - after_pre) * 1e3
+
+        scene_id = int(np.argmax(scene_logp[0])) if requested_id is None else requested_id
+        pose_b7 = np.ascontiguousarray(pose_all[:, scene_id], dtype=np.float32)
+        apr_pose = Pose.from_vector(pose_b7[0])
+        steps: list[RefineStep] = []
+        if iterations > 0:
+            if self.manifest.visual_encoder == "paper":
+                latent_x_all, latent_q_all = self._sessions["image_encoder"].run(
+                    list(GRAPH_IO["image_encoder"][1]), {"image": x_b3hw}
+                )
+                timings.image_encode_ms = (time.perf_counter() - after_apr) * 1e3
+            feeds = {
+                "latent_x": np.ascontiguousarray(latent_x_all[:, scene_id]),
+                "latent_q": np.ascontiguousarray(latent_q_all[:, scene_id]),
+                "scene": np.array([scene_id], dtype=np.int64),
+            }
+            refine = self._sessions["refine_step"]
+            for _ in range(iterations):
+                step_start = time.perf_counter()
+                pose_b7, rel_pose_b7 = refine.run(list(GRAPH_IO["refine_step"][1]), {**feeds, "pose": pose_b7})
+                timings.refine_ms.append((time.perf_counter() - step_start) * 1e3)
+                if trace:
+                    steps.append(RefineStep(Pose.from_vector(pose_b7[0]), Pose.from_vector(rel_pose_b7[0])))
+        timings.total_ms = (time.perf_counter() - start) * 1e3
+        return LocalizationResult(
+            pose=Pose.from_vector(pose_b7[0]),
+            apr_pose=apr_pose,
+            scene_id=scene_id,
+            scene_name=self.manifest.scenes[scene_id],
+            scene_confidence=math.exp(float(scene_logp[0, scene_id])),
+            scene_source="classified" if requested_id is None else "requested",
+            iterations=iterations,
+            trace=steps if trace else None,
+            timings=timings,
+        )
+
+    def warm_up(self, runs: int, iterations: int) -> None:
+        """Run the whole pipeline `runs` times on a mid-grey image (first-run allocations, caches)."""
+        size = self.manifest.preprocess.resize_shorter
+        image = Image.new("RGB", (size, size), (128, 128, 128))
+        for _ in range(runs):
+            self.localize(image, iterations=iterations)

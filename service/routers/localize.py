@@ -1,0 +1,66 @@
+"""``POST /v1/localize``: one image in, its camera pose out."""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request
+
+from service.deps import IterationsParam, RequestIdDep, SceneParam, ServiceDep
+from service.imaging import decode_image
+from service.pipeline import LocalizationResult
+from service.problems import problem_responses
+from service.schemas import LocalizeResponse
+from service.telemetry import memory_usage
+from service.uploads import IMAGE_BODY_OPENAPI, read_image_upload
+
+router = APIRouter(prefix="/v1", tags=["localize"])
+
+
+@router.post(
+    "/localize",
+    response_model=LocalizeResponse,
+    openapi_extra=IMAGE_BODY_OPENAPI,
+    responses=problem_responses(
+        "bad_request", "payload_too_large", "image_too_large", "unsupported_media_type", "validation_error",
+        "missing_image", "empty_image", "invalid_image", "truncated_image", "iterations_out_of_range",
+        "unknown_scene", "overloaded",
+    ),
+)
+async def localize(
+    request: Request,
+    service: ServiceDep,
+    request_id: RequestIdDep,
+    iterations: IterationsParam,
+    scene: SceneParam,
+    trace: Annotated[bool, Query(description="include every refinement iteration in the answer")] = False,
+) -> LocalizeResponse:
+    """Camera pose of one image: APR estimate, then `iterations` PAE-RPR refinement steps.
+
+    The pose is camera-to-world: position_m is the camera centre in the scene's world frame
+    (metres), quaternion_wxyz the camera-to-world rotation, w first.
+    """
+    data = await read_image_upload(request)
+    settings, localizer = service.settings, service.localizer
+
+    def work() -> tuple[LocalizationResult, float]:
+        start = time.perf_counter()
+        image = decode_image(data, settings.max_image_pixels)
+        decode_ms = (time.perf_counter() - start) * 1e3
+        return localizer.localize(image, iterations, scene=scene, trace=trace), decode_ms
+
+    result, decode_ms = await service.run_inference(work)
+    stage = service.metrics.stage_seconds
+    t = result.timings
+    stage.labels("decode").observe(decode_ms / 1e3)
+    stage.labels("preprocess").observe(t.preprocess_ms / 1e3)
+    stage.labels("apr").observe(t.apr_ms / 1e3)
+    if t.image_encode_ms is not None:
+        stage.labels("image_encode").observe(t.image_encode_ms / 1e3)
+    for step_ms in t.refine_ms:
+        stage.labels("refine").observe(step_ms / 1e3)
+    stage.labels("total").observe((decode_ms + t.total_ms) / 1e3)
+    return LocalizeResponse.of(
+        result, request_id, localizer.manifest.bundle_id, decode_ms, memory_usage(localizer.bundle_bytes), trace
+    )

@@ -1,0 +1,162 @@
+"""Response schemas of the HTTP API; their Field descriptions are the API manual (OpenAPI).
+
+Frames and units: a pose is camera-to-world. ``position_m`` is the camera centre in the scene's
+world frame, in metres; ``quaternion_wxyz`` is the rotation from camera axes to world axes, unit,
+w first, w >= 0. Durations are milliseconds (``*_ms``), memory is bytes.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.pipeline import LocalizationResult, Pose, RefineStep
+from service.telemetry import MemoryUsage
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class PoseOut(_Out):
+    position_m: list[float] = Field(
+        min_length=3, max_length=3, description="camera centre (x, y, z) in the scene's world frame, metres"
+    )
+    quaternion_wxyz: list[float] = Field(
+        min_length=4, max_length=4,
+        description="camera-to-world rotation as a unit quaternion (w, x, y, z), w >= 0",
+    )
+    frame: Literal["camera_to_world"] = Field(
+        default="camera_to_world", description="the pose maps camera coordinates to world coordinates"
+    )
+
+    @classmethod
+    def of(cls, pose: Pose) -> PoseOut:
+        return cls(position_m=list(pose.position_m), quaternion_wxyz=list(pose.quaternion_wxyz))
+
+
+class RelativePoseOut(_Out):
+    translation_m: list[float] = Field(
+        min_length=3, max_length=3,
+        description="t_rel = t_input - t_query, world frame, metres (the refiner's raw prediction)",
+    )
+    quaternion_wxyz: list[float] = Field(
+        min_length=4, max_length=4, description="R_rel = R_query^T R_input, w first, raw (not normalised)"
+    )
+
+
+class SceneOut(_Out):
+    name: str = Field(description="scene name")
+    id: int = Field(ge=0, description="scene index in the bundle's scene list")
+    confidence: float = Field(ge=0, le=1, description="the APR's probability of this scene, exp(log p)")
+    source: Literal["classified", "requested"] = Field(
+        description="'classified': the APR's most likely scene; 'requested': given by the `scene` parameter"
+    )
+
+
+class TraceStepOut(_Out):
+    iteration: int = Field(ge=1, description="refinement iteration, from 1")
+    pose: PoseOut = Field(description="pose after this iteration")
+    rel_pose: RelativePoseOut = Field(description="relative pose from the query camera to this iteration's input pose")
+
+    @classmethod
+    def of(cls, iteration: int, step: RefineStep) -> TraceStepOut:
+        rel = step.rel_pose
+        return cls(
+            iteration=iteration,
+            pose=PoseOut.of(step.pose),
+            rel_pose=RelativePoseOut(translation_m=list(rel.position_m), quaternion_wxyz=list(rel.quaternion_wxyz)),
+        )
+
+
+class TimingOut(_Out):
+    decode_ms: float = Field(ge=0, description="image decoding (Pillow), ms")
+    preprocess_ms: float = Field(ge=0, description="resize, crop, normalise, ms")
+    apr_ms: float = Field(ge=0, description="the APR graph (scene, initial pose, latents), ms")
+    image_encode_ms: float | None = Field(
+        description="the separate image encoder ('paper' bundles, when refining), ms; null otherwise"
+    )
+    refine_ms: list[float] = Field(description="one refine_step graph run per iteration, ms")
+    total_ms: float = Field(ge=0, description="decode through the last iteration, ms (excludes HTTP I/O)")
+
+
+class MemoryOut(_Out):
+    rss_bytes: int = Field(description="resident memory of this worker process after the request, bytes")
+    peak_rss_bytes: int | None = Field(description="peak resident memory of this worker process so far, bytes")
+    bundle_bytes: int = Field(description="size of the bundle's files on disk, bytes")
+
+    @classmethod
+    def of(cls, usage: MemoryUsage) -> MemoryOut:
+        return cls(rss_bytes=usage.rss_bytes, peak_rss_bytes=usage.peak_rss_bytes, bundle_bytes=usage.bundle_bytes)
+
+
+class LocalizeResponse(_Out):
+    request_id: str = Field(description="the X-Request-ID sent, or a generated one")
+    bundle_id: str = Field(description="id of the model bundle that answered")
+    iterations: int = Field(ge=0, description="refinement iterations run")
+    pose: PoseOut = Field(description="final pose: the APR pose refined `iterations` times")
+    apr_pose: PoseOut = Field(description="the APR's initial pose for the scene used")
+    scene: SceneOut
+    trace: list[TraceStepOut] | None = Field(description="every iteration, when `trace=true`; else null")
+    timing_ms: TimingOut
+    memory: MemoryOut
+
+    @classmethod
+    def of(
+        cls, result: LocalizationResult, request_id: str, bundle_id: str, decode_ms: float, memory: MemoryUsage,
+        trace: bool,
+    ) -> LocalizeResponse:
+        t = result.timings
+        return cls(
+            request_id=request_id,
+            bundle_id=bundle_id,
+            iterations=result.iterations,
+            pose=PoseOut.of(result.pose),
+            apr_pose=PoseOut.of(result.apr_pose),
+            scene=SceneOut(name=result.scene_name, id=result.scene_id, confidence=min(1.0, result.scene_confidence),
+                           source=result.scene_source),
+            trace=[TraceStepOut.of(i + 1, s) for i, s in enumerate(result.trace or [])] if trace else None,
+            timing_ms=TimingOut(decode_ms=decode_ms, preprocess_ms=t.preprocess_ms, apr_ms=t.apr_ms,
+                                image_encode_ms=t.image_encode_ms, refine_ms=list(t.refine_ms),
+                                total_ms=decode_ms + t.total_ms),
+            memory=MemoryOut.of(memory),
+        )
+
+
+class StageStatsOut(_Out):
+    """Statistics of one stage over the timed runs; percentiles by linear interpolation."""
+
+    count: int = Field(description="timed runs")
+    mean_ms: float
+    std_ms: float = Field(description="population standard deviation, ms")
+    min_ms: float
+    p50_ms: float
+    p90_ms: float
+    p95_ms: float
+    p99_ms: float
+    max_ms: float
+
+
+class BenchmarkCaseOut(_Out):
+    iterations: int = Field(ge=0, description="refinement iterations per run")
+    repeats: int = Field(ge=1, description="timed runs (after the warm-up)")
+    warmup: int = Field(ge=0, description="untimed runs before")
+    stages: dict[str, StageStatsOut] = Field(
+        description="per stage: preprocess, apr, image_encode ('paper' only), refine (sum of the iterations), "
+        "refine_step (each iteration), total (preprocess through the last iteration)"
+    )
+    throughput_per_s: float = Field(description="runs per second, one after another: repeats / sum of totals")
+
+
+class BenchmarkResponse(_Out):
+    request_id: str
+    bundle_id: str
+    image: str = Field(description="'upload' or the bundle sample file used")
+    decode_ms: float = Field(description="decoding the image once, ms (not part of the runs)")
+    scene: str | None = Field(description="scene forced with `scene`, or null (classified each run)")
+    threads: int = Field(description="onnxruntime intra-op threads per session")
+    workers: int = Field(description="uvicorn worker processes configured")
+    onnxruntime_version: str
+    cases: list[BenchmarkCaseOut]
+    memory: MemoryOut

@@ -1,0 +1,65 @@
+"""Runtime settings of the service, from arguments or ``LARPOSE_*`` environment variables."""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+from pathlib import Path
+
+import psutil
+from PIL import Image
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_BUNDLE_DIR = Path(__file__).resolve().parent / "default_bundle"
+"""The bundle committed with the code; ``larpose serve`` uses it unless told otherwise."""
+
+
+class Settings(BaseSettings):
+    """Every knob of ``larpose serve``; each field is also the env var ``LARPOSE_<FIELD>``."""
+
+    model_config = SettingsConfigDict(env_prefix="LARPOSE_", extra="forbid", frozen=True)
+
+    bundle_dir: Path = Field(default=DEFAULT_BUNDLE_DIR, description="model bundle folder to serve")
+    host: str = Field(default="127.0.0.1", description="interface to listen on")
+    port: int = Field(default=8000, ge=0, le=65535, description="TCP port")
+    workers: int = Field(default=1, ge=1, description="uvicorn worker processes, each with its own sessions")
+    threads: int | None = Field(
+        default=None, ge=1,
+        description="onnxruntime intra-op threads per session; default physical cores // workers",
+    )
+    max_body_bytes: int = Field(default=10 * 1024 * 1024, ge=1, description="largest request body, bytes")
+    max_image_pixels: int = Field(
+        default=40_000_000, ge=1, le=Image.MAX_IMAGE_PIXELS,
+        description="largest decoded image, width * height (checked on the header before decoding)",
+    )
+    max_iterations: int | None = Field(
+        default=None, ge=0, description="cap on refinement steps per request, below the bundle's maximum"
+    )
+    inference_concurrency: int = Field(default=1, ge=1, description="requests inferring at once per worker")
+    max_queued: int = Field(
+        default=2, ge=0, description="requests waiting for an inference slot; beyond that the answer is 503"
+    )
+    retry_after_s: int = Field(default=1, ge=0, description="Retry-After seconds sent with 503 answers")
+    warmup_runs: int = Field(default=2, ge=0, description="pipeline runs (APR + default steps) before ready")
+    benchmark_token: SecretStr | None = Field(
+        default=None,
+        description="bearer token for POST /v1/benchmark; required when listening beyond loopback",
+    )
+    benchmark_max_repeats: int = Field(default=200, ge=1, description="largest repeats per benchmark call")
+
+    def intra_op_threads(self) -> int:
+        """`threads`, or max(1, physical cores // workers) (onnxruntime ignores OMP_NUM_THREADS)."""
+        if self.threads is not None:
+            return self.threads
+        cores = psutil.cpu_count(logical=False) or os.cpu_count() or 1
+        return max(1, cores // self.workers)
+
+    def is_loopback(self) -> bool:
+        """Whether `host` is a loopback interface only (no other machine can connect)."""
+        if self.host == "localhost":
+            return True
+        try:
+            return ipaddress.ip_address(self.host).is_loopback
+        except ValueError:
+            return False

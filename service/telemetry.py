@@ -1,0 +1,70 @@
+"""Prometheus metrics (one CollectorRegistry per app) and process memory figures.
+
+Metric names follow Prometheus practice: base units (seconds, bytes), ``_total`` for counters.
+With several uvicorn workers each worker keeps its own registry, so a scrape sees the worker
+that answered it (no multiprocess mode).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import psutil
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
+from prometheus_client.process_collector import ProcessCollector
+
+STAGES = ("decode", "preprocess", "apr", "image_encode", "refine", "total")
+_LATENCY_BUCKETS_S = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+
+
+class ServiceMetrics:
+    """The service's collectors, registered on a private registry (two apps never clash)."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        ProcessCollector(registry=self.registry)
+        self.requests = Counter(
+            "larpose_http_requests", "HTTP requests answered, by route template, method and status",
+            ("route", "method", "status"), registry=self.registry,
+        )
+        self.in_flight = Gauge(
+            "larpose_http_requests_in_flight", "HTTP requests being handled now", registry=self.registry
+        )
+        self.inference_in_use = Gauge(
+            "larpose_inference_slots_in_use", "requests admitted by the inference gate (running or waiting)",
+            registry=self.registry,
+        )
+        self.stage_seconds = Histogram(
+            "larpose_stage_duration_seconds",
+            "per-request stage latency; 'refine' is observed once per iteration",
+            ("stage",), buckets=_LATENCY_BUCKETS_S, registry=self.registry,
+        )
+        self.rejections = Counter(
+            "larpose_rejections", "requests answered with a problem document, by its code",
+            ("reason",), registry=self.registry,
+        )
+        self.bundle = Info("larpose_bundle", "the model bundle being served", registry=self.registry)
+
+
+@dataclass(frozen=True)
+class MemoryUsage:
+    """Process figures, not "model memory": the onnxruntime arena is process-wide."""
+
+    rss_bytes: int
+    peak_rss_bytes: int | None
+    bundle_bytes: int
+
+
+def memory_usage(bundle_bytes: int) -> MemoryUsage:
+    """Current RSS (psutil) and lifetime peak RSS (getrusage ru_maxrss; None where unavailable)."""
+    rss = psutil.Process().memory_info().rss
+    try:
+        import resource
+    except ImportError:  # not on Windows
+        peak = None
+    else:
+        maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        peak = int(maxrss if sys.platform == "darwin" else maxrss * 1024)  # bytes on macOS, KiB on Linux
+        peak = max(peak, rss)  # the kernel updates its high-water mark lazily
+    return MemoryUsage(rss_bytes=rss, peak_rss_bytes=peak, bundle_bytes=bundle_bytes)

@@ -1,0 +1,180 @@
+"""Health, model metadata, metrics and the benchmark route, in process."""
+
+import json
+
+import pytest
+from prometheus_client.parser import text_string_to_metric_families
+
+from larpose.bundle import BundleManifest
+from tests.service.conftest import make_settings, running_app
+
+pytestmark = pytest.mark.anyio
+
+PNG = {"content-type": "image/png"}
+
+
+def _samples(text: str) -> dict[tuple[str, tuple], float]:
+    return {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for family in text_string_to_metric_families(text)
+        for s in family.samples
+    }
+
+
+async def test_health_routes(shared_app):
+    c = shared_app.client
+    assert (await c.get("/healthz")).json() == {"status": "ok"}
+    ready = await c.get("/readyz")
+    assert ready.json() == {"status": "ready", "bundle_id": shared_app.service.localizer.manifest.bundle_id}
+    for path in ("/v2/health/live", "/v2/health/ready", "/v2/models/larpose/ready"):
+        r = await c.get(path)
+        assert (r.status_code, r.content) == (200, b"")
+
+
+async def test_not_ready_answers_503(shared_app):
+    shared_app.service.ready = False
+    try:
+        assert (await shared_app.client.get("/v2/health/ready")).status_code == 503
+        assert (await shared_app.client.get("/v2/models/larpose/ready")).status_code == 503
+        r = await shared_app.client.get("/readyz")
+        assert (r.status_code, r.json()["code"]) == (503, "not_ready")
+    finally:
+        shared_app.service.ready = True
+
+
+async def test_model_routes(shared_app, tiny_bundle):
+    c = shared_app.client
+    manifest = (await c.get("/v1/model")).json()
+    assert BundleManifest.model_validate(manifest) == BundleManifest.model_validate_json(
+        (tiny_bundle / "manifest.json").read_text()
+    )
+    server = (await c.get("/v2")).json()
+    assert server["name"] == "larpose" and server["extensions"] == []
+    model = (await c.get("/v2/models/larpose")).json()
+    assert model["bundle_id"] == manifest["bundle_id"]
+    assert [o["name"] for o in model["outputs"]] == ["position_m", "quaternion_wxyz", "scene"]
+    r = await c.get("/v2/models/other")
+    assert (r.status_code, r.json()["code"]) == (404, "not_found")
+    assert r.json()["error"] == "no model named 'other'; this server serves 'larpose'"
+
+
+async def test_openapi_documents_units(shared_app):
+    schema = (await shared_app.client.get("/openapi.json")).json()
+    pose = schema["components"]["schemas"]["PoseOut"]["properties"]
+    assert "metres" in pose["position_m"]["description"]
+    assert "camera-to-world" in pose["quaternion_wxyz"]["description"]
+    body = schema["paths"]["/v1/localize"]["post"]["requestBody"]["content"]
+    assert set(body) == {"multipart/form-data", "image/jpeg", "image/png", "image/webp"}
+
+
+async def test_metrics_count_requests_and_stages(shared_app, sample_png):
+    c = shared_app.client
+    before = _samples((await c.get("/metrics")).text)
+    assert (await c.post("/v1/localize", params={"iterations": 3}, content=sample_png, headers=PNG)).status_code == 200
+    assert (await c.post("/v1/localize", params={"scene": "nope"}, content=b"x", headers=PNG)).status_code == 422
+    after = _samples((await c.get("/metrics")).text)
+
+    def delta(name, **labels):
+        key = (name, tuple(sorted(labels.items())))
+        return after.get(key, 0.0) - before.get(key, 0.0)
+
+    route = {"route": "/v1/localize", "method": "POST"}
+    assert delta("larpose_http_requests_total", status="200", **route) == 1
+    assert delta("larpose_http_requests_total", status="422", **route) == 1
+    assert delta("larpose_stage_duration_seconds_count", stage="refine") == 3
+    assert delta("larpose_stage_duration_seconds_count", stage="total") == 1
+    assert delta("larpose_stage_duration_seconds_count", stage="decode") == 1
+    assert delta("larpose_rejections_total", reason="unknown_scene") == 1
+    assert after[("larpose_http_requests_in_flight", ())] == 1  # the scrape itself
+    assert after[("larpose_inference_slots_in_use", ())] == 0
+    assert after[("process_resident_memory_bytes", ())] > 0
+    bundle_id = shared_app.service.localizer.manifest.bundle_id
+    assert any(name == "larpose_bundle_info" and ("bundle_id", bundle_id) in labels for name, labels in after)
+
+
+async def test_two_apps_have_separate_registries(shared_app, tiny_bundle, sample_png):
+    async with running_app(make_settings(tiny_bundle, warmup_runs=0)) as other:
+        assert (await other.client.post("/v1/localize", content=sample_png, headers=PNG)).status_code == 200
+        samples = _samples((await other.client.get("/metrics")).text)
+    key = ("larpose_http_requests_total", (("method", "POST"), ("route", "/v1/localize"), ("status", "200")))
+    assert samples[key] == 1
+
+
+async def test_benchmark_on_the_bundle_sample(shared_app):
+    r = await shared_app.client.post("/v1/benchmark", params=[("repeats", 3), ("warmup", 1), ("iterations", 2),
+                                                               ("iterations", 0)])
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["image"] == "samples/aisle-000.png"
+    assert body["threads"] == 1 and body["workers"] == 1
+    assert [case["iterations"] for case in body["cases"]] == [0, 2]
+    zero, two = body["cases"]
+    assert set(zero["stages"]) == {"preprocess", "apr", "total"}
+    assert set(two["stages"]) == {"preprocess", "apr", "refine", "refine_step", "total"}
+    assert two["stages"]["refine_step"]["count"] == 6 and two["stages"]["total"]["count"] == 3
+    for case in body["cases"]:
+        assert case["repeats"] == 3 and case["warmup"] == 1
+        for stats in case["stages"].values():
+            order = [stats[k] for k in ("min_ms", "p50_ms", "p90_ms", "p95_ms", "p99_ms", "max_ms")]
+            assert order == sorted(order) and stats["std_ms"] >= 0
+            assert stats["min_ms"] <= stats["mean_ms"] <= stats["max_ms"]
+        total = case["stages"]["total"]
+        assert case["throughput_per_s"] == pytest.approx(1e3 / total["mean_ms"], rel=1e-6)
+    assert body["memory"]["rss_bytes"] > 0
+
+
+async def test_benchmark_on_an_upload_with_a_scene(shared_app, sample_png):
+    r = await shared_app.client.post("/v1/benchmark", params={"repeats": 1, "warmup": 0, "scene": "checkout"},
+                                     files={"image": ("q.png", sample_png, "image/png")})
+    assert r.status_code == 200, r.text
+    assert r.json()["image"] == "upload" and r.json()["scene"] == "checkout"
+    assert [case["iterations"] for case in r.json()["cases"]] == [0, 2]  # 0 and the bundle default
+
+
+@pytest.mark.parametrize(
+    ("params", "code"),
+    [({"repeats": 11}, "validation_error"), ({"iterations": list(range(9))}, "validation_error"), ({"repeats": 0}, "validation_error"),
+     ({"iterations": 9}, "iterations_out_of_range"), ({"scene": "x"}, "unknown_scene")],
+)
+async def test_benchmark_bounds(shared_app, params, code):
+    r = await shared_app.client.post("/v1/benchmark", params=params)
+    assert (r.status_code, r.json()["code"]) == (422, code)
+
+
+async def test_benchmark_one_at_a_time(shared_app):
+    slot = shared_app.service.benchmark_slot
+    await slot.acquire()
+    try:
+        r = await shared_app.client.post("/v1/benchmark", params={"repeats": 1})
+    finally:
+        slot.release()
+    assert (r.status_code, r.json()["code"], r.headers["retry-after"]) == (503, "benchmark_busy", "1")
+    assert (await shared_app.client.post("/v1/benchmark", params={"repeats": 1, "warmup": 0})).status_code == 200
+
+
+async def test_benchmark_token(tiny_bundle):
+    async with running_app(make_settings(tiny_bundle, warmup_runs=0, benchmark_token="s3cret")) as app:
+        params = {"repeats": 1, "warmup": 0, "iterations": 0}
+        missing = await app.client.post("/v1/benchmark", params=params)
+        wrong = await app.client.post("/v1/benchmark", params=params, headers={"authorization": "Bearer nope"})
+        right = await app.client.post("/v1/benchmark", params=params, headers={"authorization": "Bearer s3cret"})
+    for r in (missing, wrong):
+        assert (r.status_code, r.json()["code"], r.headers["www-authenticate"]) == (401, "unauthorized", "Bearer")
+        assert "s3cret" not in r.text
+    assert right.status_code == 200
+
+
+async def test_benchmark_disabled_beyond_loopback_without_token(tiny_bundle):
+    async with running_app(make_settings(tiny_bundle, warmup_runs=0, host="0.0.0.0")) as app:
+        r = await app.client.post("/v1/benchmark", params={"repeats": 1})
+        assert (r.status_code, r.json()["code"]) == (403, "benchmark_disabled")
+        assert "LARPOSE_BENCHMARK_TOKEN" in r.json()["detail"]
+        assert (await app.client.get("/readyz")).status_code == 200
+
+
+async def test_settings_reach_the_sessions(tiny_bundle):
+    async with running_app(make_settings(tiny_bundle, warmup_runs=0, threads=2, max_iterations=1)) as app:
+        assert app.service.localizer.threads == 2
+        r = await app.client.post("/v1/localize", params={"iterations": 2}, content=b"x", headers=PNG)
+        assert r.json()["detail"] == "iterations must be between 0 and 1, got 2"
+        assert json.loads((await app.client.get("/v1/model")).text)["max_iterations"] == 5  # the manifest's own

@@ -1,0 +1,99 @@
+"""Out of process: the service never imports torch, and a real `larpose serve` answers on loopback."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import httpx
+import pytest
+
+from tests.service.conftest import free_port
+
+READY_TIMEOUT_S = 90
+
+
+def _clean_env() -> dict[str, str]:
+    return {k: v for k, v in os.environ.items() if not k.startswith("LARPOSE_")}
+
+
+def test_service_never_imports_torch(tiny_bundle):
+    script = textwrap.dedent(
+        f"""
+        import sys
+        import numpy as np
+        import service.app, service.cli
+        from larpose.cli import build_parser
+        from service.pipeline import Localizer
+        build_parser().parse_args(["serve", "--port", "1"])
+        service.app.create_app(service.app.Settings(bundle_dir={str(tiny_bundle)!r}))
+        result = Localizer.from_bundle({str(tiny_bundle)!r}, threads=1).localize(
+            np.zeros((64, 64, 3), np.uint8), iterations=1)
+        assert result.iterations == 1
+        # training.cli and export.cli are the torch-free command modules `larpose` registers.
+        heavy = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "models", "onnx", "onnxscript")
+                       or (m.split(".")[0] in ("training", "export") and m not in ("training", "training.cli",
+                                                                                     "export", "export.cli")))
+        assert not heavy, heavy
+        """
+    )
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=_clean_env())
+    assert run.returncode == 0, run.stderr
+
+
+def test_serve_refuses_a_missing_bundle(tmp_path):
+    missing = tmp_path / "no-bundle"
+    run = subprocess.run([sys.executable, "-m", "larpose.cli", "serve", "--bundle", str(missing)],
+                         capture_output=True, text=True, timeout=60, env=_clean_env())
+    assert run.returncode == 1
+    assert run.stderr.strip() == f"larpose: error: {missing}: bundle folder does not exist"
+
+
+def test_real_server(tiny_bundle, sample_png):
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    server = subprocess.Popen(
+        [sys.executable, "-m", "larpose.cli", "serve", "--bundle", str(tiny_bundle), "--port", str(port),
+         "--threads", "1", "--warmup-runs", "1", "--max-body-bytes", "100000"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_clean_env(),
+    )
+    try:
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while True:
+            if server.poll() is not None:
+                pytest.fail(f"larpose serve exited with {server.returncode}:\n{server.communicate()[0]}")
+            try:
+                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > deadline:
+                pytest.fail(f"larpose serve not ready after {READY_TIMEOUT_S} s")
+            time.sleep(0.2)
+
+        r = httpx.post(f"{base}/v1/localize", params={"iterations": 1, "trace": "true"},
+                       files={"image": ("q.png", sample_png, "image/png")}, headers={"X-Request-ID": "real-1"},
+                       timeout=30)
+        assert r.status_code == 200, r.text
+        assert r.headers["x-request-id"] == "real-1" == r.json()["request_id"]
+        assert r.json()["pose"] == r.json()["trace"][0]["pose"]
+
+        too_big = httpx.post(f"{base}/v1/localize", content=b"\0" * 100_001, headers={"content-type": "image/png"},
+                             timeout=30)
+        assert (too_big.status_code, too_big.json()["code"]) == (413, "payload_too_large")
+
+        metrics = httpx.get(f"{base}/metrics", timeout=10).text
+        assert 'larpose_http_requests_total{method="POST",route="/v1/localize",status="200"} 1.0' in metrics
+        assert httpx.get(f"{base}/v2/health/live", timeout=10).status_code == 200
+    finally:
+        server.send_signal(signal.SIGTERM)
+        try:
+            log, _ = server.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            log, _ = server.communicate()
+    # uvicorn shuts down gracefully, then re-raises the captured SIGTERM.
+    assert server.returncode in (0, -signal.SIGTERM), log
+    assert "Application shutdown complete." in log
