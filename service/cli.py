@@ -10,6 +10,7 @@ its own app, and its own onnxruntime sessions, after it starts. The benchmark to
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib.util
 import os
 from pathlib import Path
@@ -53,6 +54,7 @@ def _serve(args: argparse.Namespace) -> int:
         if importlib.util.find_spec(module) is None:
             raise MissingExtraError("serve", module)
     import uvicorn
+    from uvicorn.config import LOGGING_CONFIG
 
     from larpose.bundle import load_manifest
     from service.settings import Settings
@@ -64,6 +66,9 @@ def _serve(args: argparse.Namespace) -> int:
     load_manifest(settings.bundle_dir, verify=True)
     for field, value in overrides.items():
         os.environ[f"LARPOSE_{field.upper()}"] = str(value)
+    # uvicorn configures logging in every worker; route the service's own loggers through it too.
+    log_config = copy.deepcopy(LOGGING_CONFIG)
+    log_config["loggers"]["service"] = {"handlers": ["default"], "level": args.log_level.upper(), "propagate": False}
     uvicorn.run(
         "service.app:create_app_from_env",
         factory=True,
@@ -71,6 +76,7 @@ def _serve(args: argparse.Namespace) -> int:
         port=settings.port,
         workers=settings.workers,
         log_level=args.log_level,
+        log_config=log_config,
         timeout_graceful_shutdown=30,
     )
     return 0
