@@ -213,10 +213,12 @@ def stage_header(kind: str, model_config: Any, scene_list: SceneList, data_dir: 
     )
 
 
-def existing_final(run_dir: Path, name: str, overwrite: bool, parents: tuple[str, ...] = ()) -> Path | None:
+def existing_final(run_dir: Path, name: str, overwrite: bool, config: dict[str, Any], data_dir: Path,
+                   parents: tuple[str, ...] = ()) -> Path | None:
     """The finished checkpoint of `name` if it exists and may be kept (else None, after removing
-    it and its resumable checkpoint when overwriting). A kept checkpoint whose parents changed since
-    it was trained is an error: retraining is needed."""
+    it and its resumable checkpoint when overwriting). A kept checkpoint must have been trained with
+    this train config, on this dataset and from the current parent checkpoints; otherwise
+    CheckpointError (retraining needs --overwrite)."""
     final, last = run_dir / f"{name}.pt", run_dir / f"{name}_last.pt"
     if overwrite:
         final.unlink(missing_ok=True)
@@ -224,11 +226,15 @@ def existing_final(run_dir: Path, name: str, overwrite: bool, parents: tuple[str
         return None
     if not final.is_file():
         return None
-    if parents:
-        recorded = load_checkpoint(final).get("parents")
-        if recorded != parent_record(run_dir, *parents):
-            raise CheckpointError(final, f"was trained from other {'/'.join(parents)} checkpoints; "
-                                         "pass --overwrite to retrain")
+    ckpt = load_checkpoint(final)
+    if ckpt["train_config"] != config:
+        raise CheckpointError(final, "was trained with another configuration (profile, seed, subset or stage "
+                                     "settings); pass --overwrite to retrain")
+    if ckpt["dataset"]["hash"] != dataset_hash(data_dir):
+        raise CheckpointError(final, f"was trained on another dataset than {data_dir}; pass --overwrite to retrain")
+    if parents and ckpt.get("parents") != parent_record(run_dir, *parents):
+        raise CheckpointError(final, f"was trained from other {'/'.join(parents)} checkpoints; "
+                                     "pass --overwrite to retrain")
     log.info("%s: %s exists, skipping (pass --overwrite to retrain)", name, final)
     return final
 

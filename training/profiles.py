@@ -107,7 +107,9 @@ class RPRStage:
     """PAE-based RPR (models.pae_rpr.PAERPR): query a, encoded pose b, target relative_pose(a -> b).
 
     pairs: "camnet" (overlap pairs, reference pose = GT of b), "perturbed" (b = perturbed GT of a,
-    `perturbed_per_image` fresh draws per training image each epoch) or "both".
+    drawn afresh every epoch: `perturbed_per_image` per training image) or "both" (every CamNet pair
+    plus as many perturbed pairs, on uniformly drawn training images, as make `perturbed_share` of
+    the epoch's pairs; with no CamNet pair, as "perturbed").
     finetune_pae: train the PAE inside the RPR too (else frozen). flip_probability: swap a and b of a
     CamNet pair (the reference's augmentation). model.visual_encoder "shared": the frozen APR's cached
     latents are the image latents; "paper": a copy of the APR is fine-tuned on images.
@@ -119,6 +121,7 @@ class RPRStage:
     camnet: CamNetPairsConfig = CamNetPairsConfig()
     perturbation: PerturbationConfig = PerturbationConfig()
     perturbed_per_image: int = 1
+    perturbed_share: float = 0.5
     flip_probability: float = 0.5
     finetune_pae: bool = True
     s_x: float = 0.0
@@ -128,6 +131,8 @@ class RPRStage:
     def __post_init__(self) -> None:
         if self.pairs not in ("camnet", "perturbed", "both"):
             raise ValueError(f"pairs must be 'camnet', 'perturbed' or 'both', got {self.pairs!r}")
+        if not 0 <= self.perturbed_share < 1:
+            raise ValueError(f"perturbed_share must be in [0, 1), got {self.perturbed_share}")
 
 
 @dataclass(frozen=True)
@@ -174,7 +179,9 @@ PAPER = Profile(
 CPU = Profile(
     name="cpu",
     image=ImageConfig(resize=144, crop=128),
-    apr=APRStage(optim=OptimConfig(batch_size=16, epochs=4, lr=2e-4, lr_step_epochs=3), layers=2),
+    # Measured on a shared 2-core machine (1 thread, CPU time): 1.49 s per APR step of 16 at 128 px, i.e. about
+    # 6 min per 7000-image epoch on two dedicated cores; 6 epochs + caches, pairs, RPR and evaluations ~ 48 min.
+    apr=APRStage(optim=OptimConfig(batch_size=16, epochs=6, lr=2e-4, lr_step_epochs=4), layers=2),
     pae=PAEStage(optim=OptimConfig(batch_size=64, epochs=40, lr=1e-3, lr_step_epochs=30)),
     rpr=RPRStage(
         optim=OptimConfig(batch_size=64, epochs=6, lr=1e-4, lr_step_epochs=4, max_steps_per_epoch=600),

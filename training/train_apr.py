@@ -45,7 +45,7 @@ def load_apr(path: Path) -> MSTransformer:
 def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset: float | None = None,
          overwrite: bool = False) -> Path:
     data_dir, run_dir = Path(data_dir), Path(run_dir)
-    kept = existing_final(run_dir, NAME, overwrite)
+    kept = existing_final(run_dir, NAME, overwrite, train_config(profile, NAME, subset), data_dir)
     if kept is not None:
         return kept
     with torch_threads(profile.num_threads):

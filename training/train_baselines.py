@@ -67,7 +67,8 @@ def _train_all(profile: Profile, data_dir: Path, run_dir: Path, subset: float | 
     summaries = {}
     for name in NAMES:
         parents = ("apr",) if name == "image_rpr" else ("apr", "pae")
-        kept = existing_final(run_dir, name, overwrite, parents=parents)
+        kept = existing_final(run_dir, name, overwrite, train_config(profile, "baselines", subset), data_dir,
+                              parents=parents)
         if kept is not None:
             summaries.update(load_checkpoint(kept)["metrics"]["test"])
             continue

@@ -105,7 +105,7 @@ def load_pae(path: Path) -> PoseAutoEncoder:
 def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset: float | None = None,
          overwrite: bool = False) -> Path:
     data_dir, run_dir = Path(data_dir), Path(run_dir)
-    kept = existing_final(run_dir, NAME, overwrite, parents=("apr",))
+    kept = existing_final(run_dir, NAME, overwrite, train_config(profile, NAME, subset), data_dir, parents=("apr",))
     if kept is not None:
         return kept
     with torch_threads(profile.num_threads):

@@ -88,7 +88,8 @@ def load_rpr(path: Path) -> PAERPR:
 def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset: float | None = None,
          overwrite: bool = False) -> Path:
     data_dir, run_dir = Path(data_dir), Path(run_dir)
-    kept = existing_final(run_dir, NAME, overwrite, parents=("apr", "pae"))
+    kept = existing_final(run_dir, NAME, overwrite, train_config(profile, NAME, subset), data_dir,
+                          parents=("apr", "pae"))
     if kept is not None:
         return kept
     with torch_threads(profile.num_threads):
@@ -132,9 +133,14 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
         if camnet is not None and len(camnet):
             parts.append(flip_pairs(camnet, rng.random(len(camnet)) < stage.flip_probability))
         if perturbation is not None:
-            rows = np.tile(np.arange(len(train)), stage.perturbed_per_image)
-            parts.append(perturbed_pairs(train.labels, train.scene_ids, rows, perturbation, rng))
+            parts.append(perturbed_pairs(train.labels, train.scene_ids, perturbed_rows(rng), perturbation, rng))
         return concat_pairs(parts)
+
+    def perturbed_rows(rng: np.random.Generator) -> np.ndarray:
+        if camnet is None or len(camnet) == 0:
+            return np.tile(np.arange(len(train)), stage.perturbed_per_image)
+        count = round(stage.perturbed_share / (1 - stage.perturbed_share) * len(camnet))
+        return rng.integers(0, len(train), size=count)
 
     def batches(epoch: int) -> list[Pairs]:
         pairs = epoch_pairs(epoch)
@@ -178,7 +184,7 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
                                 profile.eval_batch_size, desc="rpr test")
     metrics = {"test": score(estimates, test, scene_list),
                "pairs": {"camnet": len(camnet) if camnet is not None else 0,
-                         "perturbed_per_epoch": len(train) * stage.perturbed_per_image if perturbation else 0}}
+                         "perturbed_per_epoch": len(epoch_pairs(0)) - (len(camnet) if camnet is not None else 0)}}
     for name, (pos, rot) in headline(metrics["test"]).items():
         log.info("rpr test, %s: mean of medians %.3f m, %.2f deg", name, pos, rot)
     return finish_stage(run_dir, NAME, result, metrics, time.perf_counter() - start)

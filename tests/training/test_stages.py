@@ -51,7 +51,7 @@ def test_rpr_metrics_compare_the_apr_with_one_to_three_refinements(smoke_run):
     assert list(metrics["test"]) == ["apr", "refined_1", "refined_2", "refined_3"]
     apr = json.loads((smoke_run / "apr_metrics.json").read_text())["test"]["apr"]
     assert metrics["test"]["apr"]["mean_of_medians"] == pytest.approx(apr["mean_of_medians"])
-    assert metrics["pairs"]["camnet"] > 0 and metrics["pairs"]["perturbed_per_epoch"] == 48
+    assert metrics["pairs"]["camnet"] > 0 and metrics["pairs"]["perturbed_per_epoch"] == metrics["pairs"]["camnet"]
     baselines = json.loads((smoke_run / "baselines_metrics.json").read_text())
     assert list(baselines["test"]) == ["apr", "image_rpr", "concat_pae_rpr"]
 
@@ -137,3 +137,57 @@ def test_cli_module_does_not_import_torch():
     code = "import sys, larpose.cli, training.cli; larpose.cli.build_parser(); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def _variant(**stages):
+    """SMOKE with stage fields replaced: _variant(rpr={"pairs": "perturbed"}, ...)."""
+    replaced = {name: dataclasses.replace(getattr(SMOKE, name), **fields) for name, fields in stages.items()}
+    return dataclasses.replace(SMOKE, **replaced)
+
+
+def _run_with_parents(smoke_run, tmp_path, *names):
+    run = tmp_path / "run"
+    run.mkdir()
+    for name in names:
+        shutil.copy(smoke_run / f"{name}.pt", run / f"{name}.pt")
+    shutil.copytree(smoke_run / "cache", run / "cache")
+    return run
+
+
+def test_pae_reading_of_the_reference_code_trains_on_apr_estimates(smoke_run, tiny_dataset, tmp_path):
+    run = _run_with_parents(smoke_run, tmp_path, "apr")
+    profile = _variant(pae={"pae_input": "apr_estimate", "pae_pose_loss_weight": 0.0})
+    ckpt = load_checkpoint(train_pae.main(profile, tiny_dataset, run), "pae")
+    history = ckpt["metrics"]["train_history"]
+    assert history[-1]["latent_mse"] < history[0]["latent_mse"] / 3
+    assert ckpt["train_config"]["stage"]["pae_input"] == "apr_estimate"
+
+
+def test_rpr_paper_mode_fine_tunes_its_own_visual_encoder_on_perturbed_pairs(smoke_run, tiny_dataset, tmp_path):
+    from training import train_rpr
+
+    run = _run_with_parents(smoke_run, tmp_path, "apr", "pae")
+    rpr_model = dataclasses.replace(SMOKE.rpr.model, visual_encoder="paper")
+    optim = dataclasses.replace(SMOKE.rpr.optim, epochs=2, max_steps_per_epoch=2, batch_size=4)
+    profile = _variant(rpr={"model": rpr_model, "optim": optim, "pairs": "perturbed", "finetune_pae": True,
+                            "eval_iterations": 1})
+    path = train_rpr.main(profile, tiny_dataset, run)
+    ckpt = load_checkpoint(path, "pae_rpr")
+    assert ckpt["components"]["visual_encoder"]["num_scenes"] == 2 and ckpt["pairs_file"] is None
+    assert list(ckpt["metrics"]["test"]) == ["apr", "refined_1"] and ckpt["metrics"]["pairs"]["camnet"] == 0
+    rpr = load_rpr(path)
+    apr = train_apr.load_apr(run / "apr.pt")
+    changed = [not torch.equal(a, b) for a, b in zip(rpr.visual_encoder.state_dict().values(),
+                                                     apr.state_dict().values())]
+    assert any(changed)  # the copy was fine-tuned; the APR itself is untouched
+    assert not any(torch.equal(a, b) for a, b in zip(rpr.pae.state_dict().values(),
+                                                     load_pae(run / "pae.pt").state_dict().values()))
+
+
+def test_cli_refuses_to_keep_a_stage_trained_with_other_settings(smoke_run, tiny_dataset, capsys):
+    args = ["train", "apr", "--data", str(tiny_dataset), "--profile", "smoke", "--out", str(smoke_run)]
+    assert cli_main(args + ["--subset", "0.5"]) == 1
+    assert "apr.pt: was trained with another configuration" in capsys.readouterr().err
+    assert cli_main(args + ["--seed", "4"]) == 1
+    assert cli_main(["train", "apr", "--data", str(tiny_dataset), "--profile", "cpu", "--out", str(smoke_run)]) == 1
+    assert cli_main(args) == 0
