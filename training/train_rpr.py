@@ -59,10 +59,16 @@ NAME = "rpr"
 
 
 def perturbation_for(config: PerturbationConfig, latents: dict[str, np.ndarray], train: Split) -> Perturbation:
-    """The noise of perturbed pairs: fitted to the APR's training-image errors (times fit_scale) or fixed."""
+    """The noise of perturbed pairs: fitted to the APR's errors on the training images whose scene it
+    recognises (times fit_scale; a wrong scene's estimate is in another scene's frame, and the PAE
+    encodes the recognised scene at inference) or fixed."""
     if config.source == "fixed":
         return config.fixed
-    fitted = fit_perturbation(latents["pose_pred"][:, :3], latents["pose_pred"][:, 3:], train.labels.t, train.labels.q,
+    known = latents["scene_pred"] == train.scene_ids
+    if not known.any():
+        known = np.ones(len(train), dtype=bool)
+    est = latents["pose_pred"][known]
+    fitted = fit_perturbation(est[:, :3], est[:, 3:], train.labels.t[known], train.labels.q[known],
                               scale_range=config.fixed.scale_range)
     return Perturbation(
         position_std_m=tuple(config.fit_scale * v for v in fitted.position_std_m),

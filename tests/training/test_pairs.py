@@ -223,3 +223,25 @@ def test_perturbation_composes_noise_in_the_query_camera_frame(rng):
     q_noise = rotation_vector_quat(draws.normal(size=(3, 3)) * np.radians(5.0) / np.sqrt(3.0))
     np.testing.assert_allclose(pairs.pose_b[:, :3], labels.t + t_noise, atol=1e-12)
     np.testing.assert_allclose(pairs.pose_b[:, 3:], normalize_quat(quat_multiply(labels.q, q_noise)), atol=1e-12)
+
+
+def test_perturbation_is_fitted_to_recognised_frames_and_scaled(rng):
+    pytest.importorskip("torch")
+    from training.datasets import Split
+    from training.profiles import PerturbationConfig
+    from training.train_rpr import perturbation_for
+
+    labels, _, _ = _pairs_fixture(rng)
+    labels = labels.select(np.arange(4))
+    split = Split.of(labels, SceneList(("s",)))
+    pose_pred = split.poses.astype(np.float64).copy()
+    pose_pred[0, :3] += [0.2, 0.0, 0.0]
+    pose_pred[1, :3] -= [0.2, 0.0, 0.0]
+    pose_pred[3, :3] += [50.0, 50.0, 50.0]  # this frame's scene was not recognised
+    latents = {"pose_pred": pose_pred, "scene_pred": np.array([0, 0, 0, 1])}
+    noise = perturbation_for(PerturbationConfig(source="fit", fit_scale=2.0), latents, split)
+    rms_x = np.sqrt((0.2**2 + 0.2**2) / 3)
+    np.testing.assert_allclose(noise.position_std_m, [2 * rms_x, 0.0, 0.0], atol=1e-6)
+    assert noise.rotation_rms_deg == pytest.approx(0.0, abs=1e-3)
+    fixed = PerturbationConfig(source="fixed")
+    assert perturbation_for(fixed, latents, split) == fixed.fixed
