@@ -119,7 +119,7 @@ class SynthConfig:
 
 
 def check_config(config: SynthConfig) -> None:
-    """LarposeError naming the first problem of a config (unknown scene, empty split, ...)."""
+    """LarposeError listing every problem of a config (unknown scene, nothing to render, ...)."""
     problems = []
     unknown = [s for s in config.scene_names() if s not in SCENES]
     if unknown:
