@@ -1,0 +1,1 @@
+"""`larpose export`: a trained run -> an ONNX model bundle (graphs, manifest, samples)."""

@@ -1,0 +1,58 @@
+"""`larpose export RUN_DIR --out BUNDLE_DIR`: turn a trained run into an ONNX model bundle.
+
+Torch-free at import time: the handler imports the exporter (and torch) only when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+from pathlib import Path
+
+from larpose.errors import MissingExtraError
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    export = subparsers.add_parser(
+        "export",
+        help="export a trained run to an ONNX model bundle (apr, image_encoder, refine_step)",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    export.add_argument("run_dir", type=Path, help="training run folder with the stages' checkpoints")
+    export.add_argument("--out", type=Path, required=True, help="bundle folder to write")
+    export.add_argument("--quantize", choices=("int8",), default=None,
+                        help="dynamic int8 quantization of the weights (onnxruntime.quantization)")
+    export.add_argument("--iterations", type=_positive, default=3,
+                        help="default number of refinement iterations recorded in the manifest")
+    export.add_argument("--max-iterations", type=_positive, default=10,
+                        help="most refinement iterations a request may ask for")
+    export.add_argument("--samples-per-scene", type=int, default=1,
+                        help="test-split images copied into the bundle per scene")
+    export.add_argument("--overwrite", action="store_true", help="replace an existing bundle")
+    export.set_defaults(handler=_export)
+
+
+def _export(args: argparse.Namespace) -> int:
+    for module in ("torch", "onnx", "onnxscript", "onnxruntime"):
+        if importlib.util.find_spec(module) is None:
+            raise MissingExtraError("train", module)
+    from export.export_bundle import main
+
+    out = main(
+        args.run_dir,
+        args.out,
+        quantize=args.quantize,
+        default_iterations=args.iterations,
+        max_iterations=args.max_iterations,
+        samples_per_scene=args.samples_per_scene,
+        overwrite=args.overwrite,
+    )
+    print(out)
+    return 0

@@ -1,0 +1,98 @@
+"""Dynamic int8 quantization of bundle graphs with onnxruntime's own tool (quantize_dynamic).
+
+Torch-free: ``quantize_bundle`` turns any float32 bundle into its quantized copy.
+
+Only MatMul weights are quantized (int8, per output channel; activations are quantized on the fly
+per run). That covers the transformer layers, the pose heads, the PAE and the RPR. The convolutions
+of the EfficientNet backbone stay float32: dynamic quantization turns them into ConvInteger, which
+ran about twice as slow as the float convolutions on the CPU execution provider (measured while
+writing this module), and dynamic quantization leaves Gemm nodes alone. ``MatMulConstBOnly``
+keeps attention's activation-by-activation products in float32.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Literal
+
+from tqdm import tqdm
+
+from export.signature import graph_signature
+from larpose.bundle import MANIFEST_NAME, BundleManifest, bundle_id_for, graph_spec, load_manifest, write_bundle
+from larpose.errors import BundleError
+
+log = logging.getLogger(__name__)
+
+QuantizeMode = Literal["int8"]
+QUANTIZE_MODES: tuple[str, ...] = ("int8",)
+
+
+def utc_now() -> str:
+    """The manifest's ``created_utc``: ISO 8601, seconds, UTC."""
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def quantize_graph(src: str | Path, dst: str | Path, mode: QuantizeMode = "int8") -> Path:
+    """Write the quantized version of the ONNX graph `src` (weights inside the file) to `dst`."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    if mode not in QUANTIZE_MODES:
+        raise ValueError(f"unknown quantization {mode!r}; choose one of {QUANTIZE_MODES}")
+    root = logging.getLogger()  # the quantizer logs each skipped node to the root logger at INFO
+    level = root.level
+    root.setLevel(max(level, logging.WARNING))
+    try:
+        quantize_dynamic(
+            Path(src),
+            Path(dst),
+            op_types_to_quantize=["MatMul"],
+            per_channel=True,
+            weight_type=QuantType.QInt8,
+            use_external_data_format=False,
+            extra_options={"MatMulConstBOnly": True},
+        )
+    finally:
+        root.setLevel(level)
+    return Path(dst)
+
+
+def quantize_bundle(src_dir: str | Path, out_dir: str | Path, mode: QuantizeMode = "int8",
+                    overwrite: bool = False) -> Path:
+    """Write the quantized copy of the float32 bundle `src_dir` to `out_dir` (atomically).
+
+    Same signatures, samples and metadata; new checksums, id and time; ``quantized`` set. The
+    metrics stay those measured on the float32 models (their ``source`` says so).
+    """
+    if mode not in QUANTIZE_MODES:
+        raise ValueError(f"unknown quantization {mode!r}; choose one of {QUANTIZE_MODES}")
+    src_dir, out_dir = Path(src_dir), Path(out_dir)
+    manifest = load_manifest(src_dir, verify=True)
+    if manifest.quantized:
+        raise BundleError(src_dir / MANIFEST_NAME, "is already quantized")
+    if out_dir.exists() and not overwrite:
+        raise BundleError(out_dir, "already exists; pass --overwrite to replace it")
+
+    def build(tmp: Path) -> BundleManifest:
+        specs = {}
+        for name, spec in tqdm(manifest.graphs.items(), desc=f"quantize {mode}", unit="graph"):
+            path = quantize_graph(src_dir / spec.file, tmp / spec.file, mode)
+            inputs, outputs = graph_signature(path)
+            if inputs != spec.inputs or outputs != spec.outputs:
+                raise BundleError(path, "quantization changed the graph's inputs or outputs")
+            log.info("%s: quantized (%s), %.1f MB -> %.1f MB", name, mode,
+                     (src_dir / spec.file).stat().st_size / 1e6, path.stat().st_size / 1e6)
+            specs[name] = graph_spec(tmp, spec.file, inputs, outputs)
+        for sample in manifest.samples:
+            (tmp / sample.file).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src_dir / sample.file, tmp / sample.file)
+        return manifest.model_copy(update={
+            "bundle_id": bundle_id_for(specs),
+            "created_utc": utc_now(),
+            "graphs": specs,
+            "quantized": True,
+        })
+
+    return write_bundle(out_dir, build, overwrite=overwrite)

@@ -1,0 +1,135 @@
+"""The exported bundle under onnxruntime reproduces the torch reference pipeline.
+
+ONNX side: the service's ``Localizer`` (preprocess in numpy/Pillow, apr.onnx once, the image
+encoded once, refine_step.onnx three times). Torch side: ``training.evaluate.localize_batch``
+(training's test transform) and the paper's test loop, where the query image goes through the
+encoder again on every iteration (``recompute_reference``). Held-out images only: the bundle's samples (the export's tracing and check inputs) are left
+out. Tolerances: the whole pipeline within PARITY_POSITION_M and PARITY_ORIENTATION_DEG after
+ITERATIONS steps; every graph output within assert_close(rtol=GRAPH_RTOL, atol=GRAPH_ATOL).
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("onnxruntime")
+
+import onnxruntime as ort  # noqa: E402
+
+from export.graphs import GRAPHS, build_graphs  # noqa: E402
+from larpose.bundle import load_manifest  # noqa: E402
+from larpose.data.index import load_split  # noqa: E402
+from larpose.metrics import pose_errors  # noqa: E402
+from models import pose_torch  # noqa: E402
+from service.pipeline import Localizer  # noqa: E402
+from training.checkpoint import load_checkpoint  # noqa: E402
+from training.datasets import FrameImages  # noqa: E402
+from training.evaluate import localize_batch  # noqa: E402
+from training.train_apr import load_apr  # noqa: E402
+from training.train_rpr import load_rpr  # noqa: E402
+from training.transforms import ImageConfig, load_rgb  # noqa: E402
+
+ITERATIONS = 3
+PARITY_POSITION_M = 1e-3
+PARITY_ORIENTATION_DEG = 1e-2
+GRAPH_RTOL, GRAPH_ATOL = 1e-3, 1e-5
+
+MODES = {"shared": ("pipeline_run", "pipeline_bundle"), "paper": ("pipeline_paper_run", "pipeline_paper_bundle")}
+
+
+def held_out_rows(bundle_dir: Path, data_dir: Path) -> np.ndarray:
+    """Test-split rows whose ground truth is not one of the bundle's samples."""
+    test = load_split(data_dir, "test")
+    sample_t = np.array([s.t for s in load_manifest(bundle_dir).samples])
+    is_sample = (test.t[:, None, :] == sample_t[None]).all(-1).any(-1)
+    assert is_sample.sum() == len(sample_t)
+    return np.flatnonzero(~is_sample)
+
+
+@pytest.fixture(params=sorted(MODES))
+def exported(request, pipeline_dataset):
+    run_name, bundle_name = MODES[request.param]
+    run_dir, bundle_dir = request.getfixturevalue(run_name), request.getfixturevalue(bundle_name)
+    apr, rpr = load_apr(run_dir / "apr.pt"), load_rpr(run_dir / "rpr.pt")
+    assert rpr.config.visual_encoder == request.param
+    image = ImageConfig(**load_checkpoint(run_dir / "apr.pt")["train_config"]["image"])
+    rows = held_out_rows(bundle_dir, pipeline_dataset)
+    test = load_split(pipeline_dataset, "test")
+    images = FrameImages(pipeline_dataset, test, image).test_batch(rows)
+    return apr, rpr, bundle_dir, test, rows, images
+
+
+@torch.no_grad()
+def recompute_reference(apr, rpr, images, iterations: int) -> list:
+    """The paper's test loop: [APR pose, after 1, ..., after `iterations` steps], the query's image
+    latents recomputed for every step (the APR's, or the RPR's own encoder in "paper" mode)."""
+    out = apr(images)
+    scene = out.scene
+    pose = pose_torch.join_pose(out.pose[:, :3], pose_torch.normalize_quat(out.pose[:, 3:]))
+    poses = [pose]
+    for _ in range(iterations):
+        if rpr.visual_encoder is None:
+            again = apr(images, scene)
+            latents = again.latent_x, again.latent_q
+        else:
+            latents = rpr.encode_image(images, scene)
+        pose = rpr.refine_step(*latents, pose, scene)
+        poses.append(pose)
+    return poses
+
+
+def test_pipeline_matches_torch_reference_after_three_iterations(exported, pipeline_dataset):
+    apr, rpr, bundle_dir, test, rows, images = exported
+    torch_poses, torch_scene = localize_batch(apr, rpr, images, ITERATIONS)
+    for a, b in zip(torch_poses, recompute_reference(apr, rpr, images, ITERATIONS)):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+    localizer = Localizer.from_bundle(bundle_dir, threads=1)
+    results = [localizer.localize(load_rgb(pipeline_dataset / test.img_path[r]), ITERATIONS, trace=True) for r in rows]
+
+    assert [r.scene_id for r in results] == torch_scene.tolist()
+    onnx_steps = [np.array([r.apr_pose.position_m + r.apr_pose.quaternion_wxyz for r in results])]
+    for k in range(ITERATIONS):
+        onnx_steps.append(np.array([r.trace[k].pose.position_m + r.trace[k].pose.quaternion_wxyz for r in results]))
+    for k, (want, got) in enumerate(zip(torch_poses, onnx_steps)):
+        want = want.double().numpy()
+        pos_m, rot_deg = pose_errors(got[:, :3], got[:, 3:], want[:, :3], want[:, 3:])
+        assert pos_m.max() <= PARITY_POSITION_M, f"iteration {k}: position differs by {pos_m.max() * 1e3:.4f} mm"
+        assert rot_deg.max() <= PARITY_ORIENTATION_DEG, f"iteration {k}: orientation differs by {rot_deg.max():.5f} deg"
+    final = np.array([r.pose.position_m + r.pose.quaternion_wxyz for r in results])
+    np.testing.assert_array_equal(final, onnx_steps[-1])
+    # The refinement moved the estimate: the comparison after three steps is not the APR's again.
+    assert np.abs(onnx_steps[-1][:, :3] - onnx_steps[0][:, :3]).max() > 10 * PARITY_POSITION_M
+
+
+def _session(bundle_dir: Path, name: str) -> ort.InferenceSession:
+    file = load_manifest(bundle_dir).graphs[name].file
+    return ort.InferenceSession(str(bundle_dir / file), providers=["CPUExecutionProvider"])
+
+
+def _assert_graph_matches(session: ort.InferenceSession, name: str, module, inputs: tuple) -> None:
+    input_names, output_names = GRAPHS[name]
+    got = session.run(list(output_names), {k: v.numpy() for k, v in zip(input_names, inputs)})
+    with torch.no_grad():
+        want = module(*inputs)
+    assert len(want) == len(output_names)
+    for output, w, g in zip(output_names, want, got):
+        torch.testing.assert_close(torch.from_numpy(g), w, rtol=GRAPH_RTOL, atol=GRAPH_ATOL, msg=lambda m: f"{name}.{output}: {m}")
+
+
+def test_every_graph_matches_its_torch_module(exported):
+    apr, rpr, bundle_dir, test, rows, images = exported
+    graphs = build_graphs(apr, rpr)
+    assert set(graphs) == set(load_manifest(bundle_dir).graphs)
+    _assert_graph_matches(_session(bundle_dir, "apr"), "apr", graphs["apr"], (images,))
+    if "image_encoder" in graphs:
+        _assert_graph_matches(_session(bundle_dir, "image_encoder"), "image_encoder", graphs["image_encoder"], (images,))
+    with torch.no_grad():
+        out = apr(images)
+        latents = (out.latent_x, out.latent_q) if rpr.visual_encoder is None else rpr.encode_image(images, out.scene)
+    # Raw (unnormalised) APR poses, and a batch of one: the graph must handle both.
+    refine_inputs = (*latents, out.pose, out.scene)
+    _assert_graph_matches(_session(bundle_dir, "refine_step"), "refine_step", graphs["refine_step"], refine_inputs)
+    _assert_graph_matches(_session(bundle_dir, "refine_step"), "refine_step", graphs["refine_step"],
+                          tuple(t[:1] for t in refine_inputs))
