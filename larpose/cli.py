@@ -18,10 +18,8 @@ from larpose.errors import LarposeError
 COMMAND_MODULES = (
     "larpose.data.cli",
     "training.cli",
-    "training.experiments_cli",
     "export.cli",
     "service.cli",
-    "bench.cli",
 )
 
 
