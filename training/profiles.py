@@ -179,9 +179,10 @@ PAPER = Profile(
 CPU = Profile(
     name="cpu",
     image=ImageConfig(resize=144, crop=128),
-    # Measured on a shared 2-core machine (1 thread, CPU time): 1.49 s per APR step of 16 at 128 px, i.e. about
-    # 6 min per 7000-image epoch on two dedicated cores; 6 epochs + caches, pairs, RPR and evaluations ~ 48 min.
-    apr=APRStage(optim=OptimConfig(batch_size=16, epochs=6, lr=2e-4, lr_step_epochs=4), layers=2),
+    # Measured on a shared 2-core machine (1 thread, CPU time): 1.49 s per APR step of 16 at 128 px; under load
+    # from other processes 2.2 s per step with 1 thread but 18 s with 2 (OpenMP threads spin-waiting on
+    # oversubscribed cores), hence one thread. 4 epochs of 438 steps ~ 45-65 min, then PAE, RPR and evaluations.
+    apr=APRStage(optim=OptimConfig(batch_size=16, epochs=4, lr=2e-4, lr_step_epochs=3), layers=2),
     pae=PAEStage(optim=OptimConfig(batch_size=64, epochs=40, lr=1e-3, lr_step_epochs=30)),
     rpr=RPRStage(
         optim=OptimConfig(batch_size=64, epochs=6, lr=1e-4, lr_step_epochs=4, max_steps_per_epoch=600),
@@ -194,6 +195,7 @@ CPU = Profile(
         optim=OptimConfig(batch_size=16, lr=1e-3, epochs=1, max_steps_per_epoch=150),
         camnet=CamNetPairsConfig(grid_cols=32, grid_rows=24),
     ),
+    num_threads=1,
 )
 
 SMOKE = Profile(
