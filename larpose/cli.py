@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "training.cli",
     "export.cli",
     "service.cli",
+    "bench.cli",
 )
 
 

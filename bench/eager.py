@@ -1,0 +1,93 @@
+"""Eager PyTorch pipelines from a training run's checkpoints (this module imports torch).
+
+- ``EagerPipeline.localize``: the service pipeline in eager mode: the very wrappers that
+  ``larpose export`` turns into the bundle's graphs (``export.graphs``), run by torch instead of
+  onnxruntime, with the same preprocessing and the same encode-once flow as the Localizer.
+- ``EagerPipeline.reference``: ``training.evaluate.localize_batch``, the torch reference pipeline,
+  which re-encodes the image every iteration (the paper's way); timed as a whole.
+
+Both run under ``torch.inference_mode`` with the `threads` intra-op threads each call names.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from bench.sessions import iteration_costs
+from bench.timing import RunTimings
+from export.graphs import build_graphs
+from larpose.bundle import BundleManifest
+from larpose.errors import CheckpointError
+from larpose.preprocess import preprocess_image
+from training.evaluate import localize_batch
+from training.loop import torch_threads
+from training.train_apr import load_apr
+from training.train_rpr import load_rpr
+
+CHECKPOINTS = {"apr": "apr.pt", "rpr": "rpr.pt"}
+"""What ``larpose train all`` writes into RUN_DIR and the pipelines need."""
+
+
+class EagerPipeline:
+    """The APR and PAE-RPR of RUN_DIR in eval mode; `manifest` gives the preprocessing."""
+
+    def __init__(self, run_dir: str | Path, manifest: BundleManifest):
+        run_dir = Path(run_dir)
+        self.apr = load_apr(run_dir / CHECKPOINTS["apr"])
+        self.rpr = load_rpr(run_dir / CHECKPOINTS["rpr"])
+        if self.apr.config.num_scenes != len(manifest.scenes):
+            raise CheckpointError(run_dir / CHECKPOINTS["apr"], f"has {self.apr.config.num_scenes} scenes, the "
+                                                                f"bundle {len(manifest.scenes)}: not the same models")
+        if self.rpr.config.visual_encoder != manifest.visual_encoder:
+            raise CheckpointError(run_dir / CHECKPOINTS["rpr"],
+                                  f"uses visual_encoder={self.rpr.config.visual_encoder!r}, "
+                                  f"the bundle {manifest.visual_encoder!r}")
+        self.graphs = build_graphs(self.apr, self.rpr)
+        self.manifest = manifest
+
+    def _input(self, image: Image.Image) -> torch.Tensor:
+        return torch.from_numpy(preprocess_image(image, self.manifest.preprocess)[None])
+
+    def localize(self, image: Image.Image, iterations: int, threads: int) -> tuple[np.ndarray, RunTimings]:
+        """(final pose (7,), timings): preprocess, apr, image_encode ("paper"), refine_step and iteration
+        (bench.sessions.iteration_costs) per iteration, total."""
+        with torch_threads(threads), torch.inference_mode():
+            start = time.perf_counter()
+            x_b3hw = self._input(image)
+            after_pre = time.perf_counter()
+            scene_logp, pose_all, latent_x_all, latent_q_all = self.graphs["apr"](x_b3hw)
+            after_apr = time.perf_counter()
+            scene_id = int(scene_logp[0].argmax())
+            scene_b = torch.tensor([scene_id], dtype=torch.int64)
+            pose_b7 = pose_all[:, scene_id]
+            timings: RunTimings = {"preprocess": (after_pre - start) * 1e3, "apr": (after_apr - after_pre) * 1e3}
+            refine_ms = []
+            if iterations > 0:
+                if "image_encoder" in self.graphs:
+                    latent_x_all, latent_q_all = self.graphs["image_encoder"](x_b3hw)
+                    timings["image_encode"] = (time.perf_counter() - after_apr) * 1e3
+                latent_x, latent_q = latent_x_all[:, scene_id], latent_q_all[:, scene_id]
+                for _ in range(iterations):
+                    t0 = time.perf_counter()
+                    pose_b7, _ = self.graphs["refine_step"](latent_x, latent_q, pose_b7, scene_b)
+                    refine_ms.append((time.perf_counter() - t0) * 1e3)
+            timings["refine_step"] = refine_ms
+            timings["iteration"] = iteration_costs(refine_ms, timings.get("image_encode"))
+            timings["total"] = (time.perf_counter() - start) * 1e3
+        return pose_b7[0].numpy().astype(np.float64), timings
+
+    def reference(self, image: Image.Image, iterations: int, threads: int) -> tuple[np.ndarray, RunTimings]:
+        """(final pose (7,), timings) of training.evaluate.localize_batch: preprocess, model, total."""
+        with torch_threads(threads):
+            start = time.perf_counter()
+            x_b3hw = self._input(image)
+            after_pre = time.perf_counter()
+            poses, _ = localize_batch(self.apr, self.rpr, x_b3hw, iterations)
+            end = time.perf_counter()
+        return poses[-1][0].numpy().astype(np.float64), {
+            "preprocess": (after_pre - start) * 1e3, "model": (end - after_pre) * 1e3, "total": (end - start) * 1e3}

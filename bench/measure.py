@@ -1,0 +1,420 @@
+"""`larpose bench`: every figure of the benchmark report in one run (step ``main``).
+
+Sections, in the order they run (HTTP before anything imports torch, whose threads would compete
+with the server for the cores):
+
+1. In process, onnxruntime, batch 1: the service's ``Localizer`` (image encoded once) and the
+   naive pipeline (``bench.sessions``: re-encoded every iteration, the reference's way) at each
+   iteration count, per stage; their final poses compared.
+
+Settings that are compared are timed interleaved (``bench.timing.time_interleaved``): on cores
+shared with other work, load then falls on each alike and their ratios hold.
+2. Batches of 1, 4 and 8 images through the graphs' dynamic batch dimension.
+3. HTTP: a real ``larpose serve`` on loopback (``bench.http_load``): the HTTP overhead from
+   alternating requests and in-process runs, then a bounded closed-loop load at each
+   concurrency, its RSS sampled throughout.
+4. int8 against float32: the bundle and its other precision (a given bundle, or the int8 copy
+   ``export.quantize.quantize_bundle`` writes of a float32 bundle).
+5. Eager PyTorch against the float32 onnxruntime pipeline (``bench.eager``), when a training run
+   is given; torch at its faster thread count of 1 and the onnxruntime count.
+
+``derived`` holds the ratios the targets (``bench.targets``) are judged on; ``bench.report``
+writes bench.json, bench.md and the plots. Nothing is typed in: every number comes from this run.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import tempfile
+import time
+from dataclasses import asdict, dataclass, replace
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import psutil
+from PIL import Image
+
+from bench.machine import describe_machine, load_average
+from bench.sessions import GraphSessions, localizer_timings
+from bench.timing import Bench, time_interleaved
+from larpose.bundle import BundleManifest, Sample, load_manifest
+from larpose.errors import BundleError
+from larpose.pose import orientation_error_deg, position_error_m
+from larpose.preprocess import preprocess_image
+from service.pipeline import Localizer
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1
+PAPER = {
+    "refine_iteration_ms": 37.0,
+    "model_size_mb": 86.0,
+    "hardware": "NVIDIA GeForce GTX 1080 (8 GB)",
+    "source": "Shavit & Keller, ICCVW 2025, 'Runtime and Memory Requirements': each iteration about 37 ms, "
+              "comparable to an APR run (the image is encoded again); the PAE-based RPR model is 86 MB",
+}
+MEDIA_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".webp": "image/webp"}
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """How much to measure. ``BenchConfig.quick()`` is the same benchmark with small counts."""
+
+    iterations: tuple[int, ...] = (0, 1, 3, 5)
+    """Refinement iteration counts of the in-process cases (the bundle's default is added)."""
+    repeats: int = 100
+    """Timed rounds of the in-process cases (each round runs every case once, bench.timing), and
+    paired HTTP/in-process requests; batch cases use max(3, repeats // 4) rounds."""
+    warmup: int = 5
+    batch_sizes: tuple[int, ...] = (1, 4, 8)
+    concurrencies: tuple[int, ...] = (1, 2, 4, 8)
+    duration_s: float = 10.0
+    """Wall time per HTTP concurrency level."""
+    max_requests: int = 3000
+    """Requests per HTTP concurrency level at most."""
+    eager_repeats: int = 20
+    """Timed runs per eager-PyTorch case (eager runs are slow)."""
+    threads: int | None = None
+    """onnxruntime intra-op threads; None = the service default for one worker. Eager torch is also
+    measured with 1 thread and compared at its faster count."""
+    rss_interval_s: float = 0.05
+    progress: bool = True
+
+    @classmethod
+    def quick(cls, **overrides: Any) -> BenchConfig:
+        return replace(cls(repeats=20, warmup=2, eager_repeats=5, duration_s=2.0, max_requests=300), **overrides)
+
+
+def _utc_now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def _rss_bytes() -> int:
+    return psutil.Process().memory_info().rss
+
+
+def _bundle_info(bundle_dir: Path, manifest: BundleManifest) -> dict[str, Any]:
+    graph_bytes = {name: sum((bundle_dir / f).stat().st_size for f in [spec.file, *(d.file for d in spec.data_files)])
+                   for name, spec in manifest.graphs.items()}
+    return {
+        "dir": str(bundle_dir), "bundle_id": manifest.bundle_id, "visual_encoder": manifest.visual_encoder,
+        "quantized": manifest.quantized, "scenes": len(manifest.scenes), "crop_size": manifest.preprocess.crop_size,
+        "default_iterations": manifest.default_iterations, "opset": manifest.opset,
+        "graph_bytes": graph_bytes, "models_bytes": sum(graph_bytes.values()),
+        "total_bytes": sum((bundle_dir / f).stat().st_size for f in [*manifest.files(), "manifest.json"]),
+    }
+
+
+def _sample_images(bundle_dir: Path, manifest: BundleManifest) -> list[tuple[str, Image.Image]]:
+    if not manifest.samples:
+        raise BundleError(bundle_dir / "manifest.json", "has no sample images to benchmark with")
+    out = []
+    for sample in manifest.samples:
+        with Image.open(bundle_dir / sample.file) as im:
+            out.append((sample.file, im.convert("RGB")))
+    return out
+
+
+def _max_abs(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64))))
+
+
+def _pose_vector(pose) -> np.ndarray:
+    return np.array([*pose.position_m, *pose.quaternion_wxyz], dtype=np.float64)
+
+
+def _in_process(localizer: Localizer, sessions: GraphSessions, image: Image.Image, iterations: list[int],
+                config: BenchConfig) -> dict[str, Any]:
+    benches = [Bench("encode_once", n, lambda n=n: localizer_timings(localizer, image, n)) for n in iterations]
+    benches += [Bench("naive", n, lambda n=n: sessions.naive(image, n)[1]) for n in iterations]
+    cases = time_interleaved(benches, repeats=config.repeats, warmup=config.warmup, desc="in-process",
+                             progress=config.progress)
+    deepest = max(iterations)
+    return {
+        "encode_once": [asdict(c) for c in cases if c.pipeline == "encode_once"],
+        "naive": [asdict(c) for c in cases if c.pipeline == "naive"],
+        "naive_vs_encode_once_max_abs": _max_abs(_pose_vector(localizer.localize(image, deepest).pose),
+                                                 sessions.naive(image, deepest)[0]),
+        "parity_iterations": deepest,
+    }
+
+
+def _batches(sessions: GraphSessions, images: list[Image.Image], manifest: BundleManifest,
+             config: BenchConfig) -> list[dict[str, Any]]:
+    x_n3hw = np.stack([preprocess_image(im, manifest.preprocess) for im in images])
+    n = manifest.default_iterations
+    benches = []
+    for batch in config.batch_sizes:
+        x_b3hw = np.ascontiguousarray(x_n3hw[np.arange(batch) % len(x_n3hw)])
+        benches.append(Bench("batched", n, lambda x=x_b3hw: sessions.batched(x, n)[1], batch=batch))
+    cases = time_interleaved(benches, repeats=max(3, config.repeats // 4), warmup=1, desc="batches",
+                             progress=config.progress)
+    return [asdict(c) for c in cases]
+
+
+def _http(bundle_dir: Path, image_file: Path, localizer: Localizer, image: Image.Image, threads: int,
+          iterations: int, config: BenchConfig, work_dir: Path) -> dict[str, Any]:
+    from bench.http_load import ServerSettings, load_test
+
+    defaults = Settings.model_fields
+    server = ServerSettings(bundle_dir=bundle_dir, threads=threads, workers=1,
+                            inference_concurrency=defaults["inference_concurrency"].default,
+                            max_queued=defaults["max_queued"].default, warmup_runs=defaults["warmup_runs"].default)
+    media_type = MEDIA_TYPES.get(image_file.suffix.lower(), "application/octet-stream")
+    result = load_test(server, image_file.read_bytes(), media_type, iterations, list(config.concurrencies),
+                       config.duration_s, config.max_requests, work_dir,
+                       in_process_ms=lambda: localizer.localize(image, iterations).timings.total_ms,
+                       paired_repeats=config.repeats, rss_interval_s=config.rss_interval_s, progress=config.progress)
+    out = asdict(result)
+    out["server"]["bundle_dir"] = str(bundle_dir)
+    out["iterations"] = iterations
+    out["image"] = {"file": image_file.name, "bytes": image_file.stat().st_size, "media_type": media_type}
+    return out
+
+
+@dataclass
+class Loaded:
+    """A bundle loaded for timing: its folder, manifest, Localizer and naive-pipeline sessions."""
+
+    bundle_dir: Path
+    manifest: BundleManifest
+    localizer: Localizer
+    sessions: GraphSessions
+
+    @classmethod
+    def of(cls, bundle_dir: Path, manifest: BundleManifest, threads: int) -> Loaded:
+        return cls(bundle_dir, manifest, Localizer(bundle_dir, manifest, threads),
+                   GraphSessions(bundle_dir, manifest, threads))
+
+
+def _same_models(a: BundleManifest, b: BundleManifest, b_dir: Path) -> None:
+    """b must be a as another precision: same scenes, preprocessing, encoder mode, training and data."""
+    if (a.scenes, a.preprocess, a.visual_encoder, a.training, a.dataset) != (
+            b.scenes, b.preprocess, b.visual_encoder, b.training, b.dataset):
+        raise BundleError(b_dir / "manifest.json", "holds other models (scenes, preprocessing, training or data "
+                                                   "differ) than the benchmarked bundle")
+
+
+def _other_precision(main: Loaded, int8_dir: Path | None, fp32_dir: Path | None, threads: int,
+                     work_dir: Path) -> tuple[Loaded | None, str]:
+    """The benchmarked bundle's float32 or int8 counterpart, and where it came from (or why none).
+
+    A float32 bundle is compared with `int8_dir`, or with the int8 copy export.quantize writes;
+    an int8 bundle (the shipped default) only with a given `fp32_dir`."""
+    if main.manifest.quantized:
+        if fp32_dir is None:
+            return None, ("the benchmarked bundle is int8 and no float32 bundle was given (--fp32-bundle DIR): "
+                          "there is nothing to compare it with, and eager PyTorch has no float32 pipeline to face")
+        other_dir, want_quantized, source = fp32_dir, False, "given (--fp32-bundle)"
+    elif int8_dir is not None:
+        other_dir, want_quantized, source = int8_dir, True, "given (--int8-bundle)"
+    else:
+        if importlib.util.find_spec("onnx") is None:
+            return None, "no --int8-bundle given, and onnx (train extra) is not installed to quantize one"
+        from export.quantize import quantize_bundle
+
+        started = time.perf_counter()
+        other_dir = quantize_bundle(main.bundle_dir, work_dir / "int8-bundle", "int8")
+        want_quantized = True
+        source = f"written by export.quantize.quantize_bundle in {time.perf_counter() - started:.1f} s"
+    manifest = load_manifest(other_dir, verify=True)
+    if manifest.quantized != want_quantized:
+        raise BundleError(other_dir / "manifest.json",
+                          f"is {'' if manifest.quantized else 'not '}quantized; "
+                          f"expected {'an int8' if want_quantized else 'a float32'} bundle")
+    _same_models(main.manifest, manifest, Path(other_dir))
+    return Loaded.of(Path(other_dir), manifest, threads), source
+
+
+def _precision(fp32: Loaded, int8: Loaded, source: str, samples: list[tuple[str, Image.Image]],
+               truth: list[Sample], config: BenchConfig) -> dict[str, Any]:
+    """float32 and int8 Localizers timed interleaved at 0 and the default iterations; poses compared
+    on every sample of the benchmarked bundle (`truth`: their ground truth, in order)."""
+    image = samples[0][1]
+    n = fp32.manifest.default_iterations
+    benches = [Bench(name, k, lambda loc=loaded.localizer, k=k: localizer_timings(loc, image, k))
+               for name, loaded in (("fp32", fp32), ("int8", int8)) for k in sorted({0, n})]
+    cases = time_interleaved(benches, repeats=config.repeats, warmup=config.warmup, desc="int8 vs fp32",
+                             progress=config.progress)
+    deviation, error = [], {"fp32": [], "int8": []}
+    for (file, im), sample in zip(samples, truth):
+        a, b = fp32.localizer.localize(im, n).pose, int8.localizer.localize(im, n).pose
+        deviation.append({"file": file,
+                          "position_m": float(position_error_m(a.position_m, b.position_m)),
+                          "orientation_deg": float(orientation_error_deg(a.quaternion_wxyz, b.quaternion_wxyz))})
+        for name, pose in (("fp32", a), ("int8", b)):
+            error[name].append((float(position_error_m(pose.position_m, sample.t)),
+                                float(orientation_error_deg(pose.quaternion_wxyz, sample.q))))
+    return {
+        "status": "measured", "source": source, "iterations": n,
+        "fp32_bundle": _bundle_info(fp32.bundle_dir, fp32.manifest),
+        "int8_bundle": _bundle_info(int8.bundle_dir, int8.manifest),
+        "cases": [asdict(c) for c in cases if c.pipeline == "int8"],
+        "fp32_cases": [asdict(c) for c in cases if c.pipeline == "fp32"], "deviation_from_fp32": deviation,
+        "sample_median_error": {name: {"position_m": float(np.median([e[0] for e in v])),
+                                       "orientation_deg": float(np.median([e[1] for e in v])), "count": len(v)}
+                                for name, v in error.items()},
+    }
+
+
+def _eager(run_dir: Path | None, fp32: Loaded | None, served: Loaded, image: Image.Image, threads: int,
+           config: BenchConfig) -> dict[str, Any]:
+    """Eager torch at the default iterations with 1 and `threads` threads (OpenMP's spinning makes
+    several threads far slower than one when other work shares the cores); then, at torch's faster
+    count, APR alone, the default iterations and the reference pipeline, interleaved with the
+    float32 onnxruntime pipelines they are compared with (and the served bundle, when that is int8)."""
+    if run_dir is None:
+        return {"status": "skipped", "note": "no --run RUN_DIR given: eager PyTorch needs the run's checkpoints"}
+    if importlib.util.find_spec("torch") is None:
+        return {"status": "skipped", "note": "torch is not installed (the train extra): eager PyTorch not measured"}
+    if fp32 is None:
+        return {"status": "skipped", "note": "the benchmarked bundle is int8 and no float32 bundle was given "
+                                             "(--fp32-bundle DIR): no float32 onnxruntime pipeline to compare with"}
+    from bench.eager import EagerPipeline
+
+    eager = EagerPipeline(run_dir, fp32.manifest)
+    n = fp32.manifest.default_iterations
+    counts = dict(repeats=config.eager_repeats, warmup=config.warmup, progress=config.progress)
+    sweep_threads = sorted({1, threads})
+    sweep = time_interleaved([Bench(f"eager_t{t}", n, lambda t=t: eager.localize(image, n, t)[1])
+                              for t in sweep_threads], desc="eager threads", **counts)
+    best = sweep_threads[int(np.argmin([c.p50("total") for c in sweep]))]
+    benches = [
+        Bench("eager", 0, lambda: eager.localize(image, 0, best)[1]),
+        Bench("eager", n, lambda: eager.localize(image, n, best)[1]),
+        Bench("eager_reference", n, lambda: eager.reference(image, n, best)[1]),
+        Bench("encode_once", 0, lambda: localizer_timings(fp32.localizer, image, 0)),
+        Bench("encode_once", n, lambda: localizer_timings(fp32.localizer, image, n)),
+        Bench("naive", n, lambda: fp32.sessions.naive(image, n)[1]),
+    ]
+    if served is not fp32:
+        benches.append(Bench("served", n, lambda: localizer_timings(served.localizer, image, n)))
+    by_name = {(c.pipeline, c.iterations): asdict(c)
+               for c in time_interleaved(benches, desc="eager vs onnxruntime", **counts)}
+    ort_pose = _pose_vector(fp32.localizer.localize(image, n).pose)
+    return {
+        "status": "measured", "run_dir": str(run_dir), "onnxruntime_bundle": fp32.manifest.bundle_id,
+        "iterations": n, "threads": best,
+        "thread_sweep": [asdict(c) | {"threads": t} for c, t in zip(sweep, sweep_threads)],
+        "cases": [by_name[("eager", 0)], by_name[("eager", n)]], "reference": by_name[("eager_reference", n)],
+        "ort_cases": [by_name[("encode_once", 0)], by_name[("encode_once", n)]], "ort_naive": by_name[("naive", n)],
+        "served": by_name.get(("served", n)),
+        "parity_max_abs": {"encode_once": _max_abs(eager.localize(image, n, best)[0], ort_pose),
+                           "reference": _max_abs(eager.reference(image, n, best)[0], ort_pose)},
+    }
+
+
+def _find(cases: list[dict[str, Any]], iterations: int) -> dict[str, Any]:
+    return next(c for c in cases if c["iterations"] == iterations)
+
+
+def derive(results: dict[str, Any]) -> dict[str, Any]:
+    """The ratios and differences the targets and the report quote, from the measured sections."""
+    once, naive = results["in_process"]["encode_once"], results["in_process"]["naive"]
+    deepest = max(c["iterations"] for c in once)
+    d: dict[str, Any] = {}
+    for name, cases in (("encode_once", once), ("naive", naive)):
+        case = _find(cases, deepest)
+        apr_p50 = case["stages"]["apr"]["p50_ms"]
+        d[f"{name}_iteration_vs_apr"] = [s["p50_ms"] / apr_p50 for s in case["per_iteration"].get("iteration", [])]
+        d[f"{name}_iteration_p50_ms"] = [s["p50_ms"] for s in case["per_iteration"].get("iteration", [])]
+        d[f"{name}_apr_p50_ms"] = apr_p50
+        d[f"{name}_total_vs_apr_only"] = {str(c["iterations"]): c["stages"]["total"]["p50_ms"]
+                                          / _find(cases, 0)["stages"]["total"]["p50_ms"] for c in cases}
+    d["iteration_cases"] = deepest
+    d["naive_vs_encode_once_total"] = {str(c["iterations"]): _find(naive, c["iterations"])["stages"]["total"]["p50_ms"]
+                                       / c["stages"]["total"]["p50_ms"] for c in once}
+    http = results["http"]
+    paired = http["paired"]
+    d["http_p50_ms"] = paired["http"]["p50_ms"]
+    d["in_process_p50_ms"] = paired["in_process"]["p50_ms"]
+    d["http_overhead_p50_ms"] = paired["overhead_p50_ms"]
+    d["service_peak_rss_bytes"] = http["peak_rss_bytes"]
+    d["service_ready_rss_bytes"] = http["ready_rss_bytes"]
+    eager = results["eager"]
+    if eager["status"] == "measured":
+        n = eager["iterations"]
+        ort_case, torch_case = _find(eager["ort_cases"], n), _find(eager["cases"], n)
+        d["eager_vs_ort_total"] = torch_case["stages"]["total"]["p50_ms"] / ort_case["stages"]["total"]["p50_ms"]
+        d["eager_vs_ort_stage"] = {stage: torch_case["stages"][stage]["p50_ms"] / ort_case["stages"][stage]["p50_ms"]
+                                   for stage in ("preprocess", "apr", "image_encode", "refine_step")
+                                   if stage in torch_case["stages"] and stage in ort_case["stages"]}
+        d["reference_vs_ort_naive_total"] = (eager["reference"]["stages"]["total"]["p50_ms"]
+                                             / eager["ort_naive"]["stages"]["total"]["p50_ms"])
+        d["reference_vs_ort_encode_once_total"] = (eager["reference"]["stages"]["total"]["p50_ms"]
+                                                   / ort_case["stages"]["total"]["p50_ms"])
+        if eager["served"] is not None:
+            d["eager_vs_served_total"] = (torch_case["stages"]["total"]["p50_ms"]
+                                          / eager["served"]["stages"]["total"]["p50_ms"])
+    int8 = results["int8"]
+    if int8["status"] == "measured":
+        n = int8["iterations"]
+        d["int8_vs_fp32_total"] = (_find(int8["cases"], n)["stages"]["total"]["p50_ms"]
+                                   / _find(int8["fp32_cases"], n)["stages"]["total"]["p50_ms"])
+        d["int8_vs_fp32_size"] = int8["int8_bundle"]["models_bytes"] / int8["fp32_bundle"]["models_bytes"]
+    d["models_mb"] = results["bundle"]["models_bytes"] / 1e6
+    d["models_vs_paper_size"] = d["models_mb"] / results["paper"]["model_size_mb"]
+    return d
+
+
+def main(config: BenchConfig, bundle_dir: str | Path, out_dir: str | Path, run_dir: str | Path | None = None,
+         int8_bundle_dir: str | Path | None = None, fp32_bundle_dir: str | Path | None = None) -> Path:
+    """Measure everything (module docstring) for the bundle; write the report into `out_dir`; return it.
+
+    `int8_bundle_dir` / `fp32_bundle_dir`: the benchmarked bundle in the other precision (the int8
+    one is written when not given and the bundle is float32). `run_dir`: the training run, for
+    eager PyTorch against the float32 bundle."""
+    from bench.report import write_report
+    from bench.targets import evaluate_targets
+
+    bundle_dir, out_dir = Path(bundle_dir), Path(out_dir)
+    started = time.perf_counter()
+    machine = describe_machine()
+    manifest = load_manifest(bundle_dir, verify=True)
+    threads = config.threads or Settings.model_construct(threads=None, workers=1).intra_op_threads()
+    iterations = sorted(set(config.iterations) | {0, manifest.default_iterations})
+    samples = _sample_images(bundle_dir, manifest)
+    image_file, image = samples[0]
+
+    rss_before = _rss_bytes()
+    t0 = time.perf_counter()
+    served = Loaded.of(bundle_dir, manifest, threads)
+    load = {"rss_before_bytes": rss_before, "rss_after_bytes": _rss_bytes(), "load_s": time.perf_counter() - t0,
+            "what": "Localizer + the naive pipeline's sessions (each graph loaded twice)"}
+
+    results: dict[str, Any] = {
+        "schema_version": SCHEMA_VERSION, "created_utc": _utc_now(),
+        "config": {**asdict(config), "threads": threads, "iterations": iterations, "image": image_file},
+        "machine": machine, "bundle": _bundle_info(bundle_dir, manifest), "paper": PAPER, "load": load,
+    }
+    log.info("bench: bundle %s (%s, %d threads), in-process cases", manifest.bundle_id, manifest.visual_encoder,
+             threads)
+    results["in_process"] = _in_process(served.localizer, served.sessions, image, iterations, config)
+    results["batch"] = _batches(served.sessions, [im for _, im in samples], manifest, config)
+    with tempfile.TemporaryDirectory(prefix="larpose-bench-") as work:
+        log.info("bench: HTTP load at concurrency %s", list(config.concurrencies))
+        results["http"] = _http(bundle_dir, bundle_dir / image_file, served.localizer, image, threads,
+                                manifest.default_iterations, config, Path(work))
+        log.info("bench: float32 against int8")
+        other, source = _other_precision(served, None if int8_bundle_dir is None else Path(int8_bundle_dir),
+                                         None if fp32_bundle_dir is None else Path(fp32_bundle_dir), threads,
+                                         Path(work))
+        fp32 = served if not manifest.quantized else other
+        if other is None:
+            results["int8"] = {"status": "skipped", "note": source}
+        else:
+            results["int8"] = _precision(fp32, other if fp32 is served else served, source, samples,
+                                         manifest.samples, config)
+        log.info("bench: eager PyTorch")
+        results["eager"] = _eager(None if run_dir is None else Path(run_dir), fp32, served, image, threads, config)
+    results["machine"]["load_average_end"] = load_average()
+    results["elapsed_s"] = time.perf_counter() - started
+    results["derived"] = derive(results)
+    results["targets"] = evaluate_targets(results)
+    write_report(results, out_dir)
+    log.info("bench: report in %s after %.0f s", out_dir, results["elapsed_s"])
+    return out_dir

@@ -1,0 +1,175 @@
+"""`larpose bench` once, with tiny counts, on the int8 copy of the smoke-trained pipeline bundle
+(served as the default bundle is), its float32 original and the run: the benchmark code cannot rot.
+Asserts the report's structure and that its figures are finite and positive, never
+how fast anything is."""
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from bench.measure import BenchConfig, Loaded, _other_precision, main  # noqa: E402
+from bench.targets import TARGETS  # noqa: E402
+from export.quantize import quantize_bundle  # noqa: E402
+from larpose.bundle import load_manifest  # noqa: E402
+from larpose.errors import BundleError  # noqa: E402
+from larpose.cli import main as cli_main  # noqa: E402
+
+TINY = BenchConfig(iterations=(0, 1, 3), repeats=3, warmup=1, eager_repeats=2, batch_sizes=(1, 2),
+                   concurrencies=(1, 2), duration_s=0.3, max_requests=12, progress=False)
+
+
+@pytest.fixture(scope="module")
+def int8_bundle(pipeline_bundle, tmp_path_factory):
+    """The int8 copy of the pipeline bundle: served as the default bundle is."""
+    return quantize_bundle(pipeline_bundle, tmp_path_factory.mktemp("bench") / "int8", "int8")
+
+
+@pytest.fixture(scope="module")
+def report(int8_bundle, pipeline_bundle, pipeline_run, tmp_path_factory):
+    out = main(TINY, int8_bundle, tmp_path_factory.mktemp("bench") / "report", run_dir=pipeline_run,
+               fp32_bundle_dir=pipeline_bundle)
+    return out, json.loads((out / "bench.json").read_text())
+
+
+def _stats_ok(stats):
+    assert stats["count"] >= 1
+    for key in ("mean_ms", "min_ms", "p50_ms", "p90_ms", "p95_ms", "p99_ms", "max_ms"):
+        assert math.isfinite(stats[key]) and stats[key] > 0, (key, stats)
+    assert stats["min_ms"] <= stats["p50_ms"] <= stats["p99_ms"] <= stats["max_ms"]
+
+
+def _case_ok(case):
+    assert case["repeats"] >= 1
+    assert math.isfinite(case["throughput_per_s"]) and case["throughput_per_s"] > 0
+    for stats in case["stages"].values():
+        _stats_ok(stats)
+    for per_iteration in case["per_iteration"].values():
+        assert len(per_iteration) == case["iterations"]
+        for stats in per_iteration:
+            _stats_ok(stats)
+
+
+def test_in_process_cases(report):
+    _, results = report
+    ip = results["in_process"]
+    assert [c["iterations"] for c in ip["encode_once"]] == [0, 1, 3]
+    assert [c["iterations"] for c in ip["naive"]] == [0, 1, 3]
+    for case in ip["encode_once"] + ip["naive"] + results["batch"]:
+        _case_ok(case)
+    assert set(ip["encode_once"][2]["stages"]) == {"preprocess", "apr", "refine_step", "refine_step_sum",
+                                                   "iteration", "iteration_sum", "total"}
+    assert {"reencode", "reencode_sum"} <= set(ip["naive"][2]["stages"])
+    assert ip["encode_once"][2]["stages"]["refine_step"]["count"] == 3 * TINY.repeats
+    # encoding once or every iteration gives the same pose (the same graphs on the same input)
+    assert ip["naive_vs_encode_once_max_abs"] < 1e-5
+    assert [c["batch"] for c in results["batch"]] == [1, 2]
+
+
+def test_http_section(report):
+    _, results = report
+    http = results["http"]
+    assert [lv["concurrency"] for lv in http["levels"]] == [1, 2]
+    for level in http["levels"]:
+        assert level["requests"] <= TINY.max_requests
+        transport = level["other_errors"].get("transport", 0)
+        assert level["ok"] + level["overloaded_503"] + sum(level["other_errors"].values()) == level["requests"] \
+            or transport > 0
+        assert level["other_errors"] == {}
+    first = http["levels"][0]
+    assert first["ok"] >= 1 and first["overloaded_503"] == 0  # one client never fills the gate
+    for key in ("latency", "server_total", "decode", "outside_pipeline"):
+        _stats_ok(first[key])
+    paired = http["paired"]
+    assert paired["repeats"] == TINY.repeats
+    for key in ("http", "in_process", "server_total", "decode", "outside_pipeline", "healthz"):
+        _stats_ok(paired[key])
+    assert paired["overhead_p50_ms"] == pytest.approx(paired["http"]["p50_ms"] - paired["in_process"]["p50_ms"])
+    assert http["ready_rss_bytes"] > 0 and http["peak_rss_bytes"] >= http["sampled_peak_rss_bytes"]
+    assert len(http["rss_samples"]) >= 2 and [p[0] for p in http["phases"]] == ["idle", "paired", "c=1", "c=2"]
+    assert http["server"]["threads"] == results["config"]["threads"]
+
+
+def test_precision_and_eager_sections(report, pipeline_bundle, pipeline_run):
+    _, results = report
+    int8 = results["int8"]
+    assert int8["status"] == "measured" and int8["int8_bundle"]["quantized"] is True
+    assert int8["int8_bundle"]["bundle_id"] == results["bundle"]["bundle_id"]
+    assert int8["fp32_bundle"]["bundle_id"] == load_manifest(pipeline_bundle).bundle_id
+    assert int8["source"] == "given (--fp32-bundle)"
+    assert int8["int8_bundle"]["models_bytes"] < int8["fp32_bundle"]["models_bytes"]
+    for case in int8["cases"] + int8["fp32_cases"]:
+        _case_ok(case)
+    assert [d["file"] for d in int8["deviation_from_fp32"]] == [s.file for s in load_manifest(pipeline_bundle).samples]
+    assert int8["sample_median_error"]["int8"]["count"] == len(int8["deviation_from_fp32"])
+    eager = results["eager"]
+    assert eager["status"] == "measured" and eager["run_dir"] == str(pipeline_run)
+    assert [c["threads"] for c in eager["thread_sweep"]] == sorted({1, results["config"]["threads"]})
+    assert eager["onnxruntime_bundle"] == int8["fp32_bundle"]["bundle_id"]  # torch faces float32
+    _case_ok(eager["served"])  # and the served int8 bundle is timed beside it
+    for case in eager["cases"] + eager["ort_cases"] + [eager["reference"], eager["ort_naive"]]:
+        _case_ok(case)
+    # the eager wrappers and training.evaluate's loop reproduce the exported graphs
+    assert eager["parity_max_abs"]["encode_once"] < 1e-3
+    assert eager["parity_max_abs"]["reference"] < 1e-3
+
+
+def test_targets_and_files(report):
+    out, results = report
+    targets = results["targets"]
+    assert [t["id"] for t in targets] == [t.id for t in TARGETS]
+    for target in targets:
+        assert target["met"] in (True, False)  # everything was measured here
+        assert math.isfinite(target["measured"]) and target["explanation"]
+    markdown = (out / "bench.md").read_text()
+    assert "## Targets" in markdown and results["bundle"]["bundle_id"] in markdown
+    for target in targets:
+        assert target["statement"] in markdown
+    for name in ("stage_latency.png", "batch_throughput.png", "http_load.png", "service_rss.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"({name})" in markdown
+
+
+def test_float32_bundle_gets_an_int8_copy(pipeline_bundle, tmp_path):
+    served = Loaded.of(pipeline_bundle, load_manifest(pipeline_bundle), threads=1)
+    other, source = _other_precision(served, None, None, threads=1, work_dir=tmp_path)
+    assert other.manifest.quantized and other.bundle_dir == tmp_path / "int8-bundle"
+    assert source.startswith("written by export.quantize.quantize_bundle")
+
+
+def test_int8_bundle_without_float32_skips_the_comparison(int8_bundle, tmp_path):
+    served = Loaded.of(int8_bundle, load_manifest(int8_bundle), threads=1)
+    assert _other_precision(served, None, None, threads=1, work_dir=tmp_path)[0] is None
+
+
+def test_rejects_a_comparison_bundle_of_other_models(int8_bundle, pipeline_bundle, tmp_path):
+    other = tmp_path / "other"
+    shutil.copytree(pipeline_bundle, other)
+    manifest = json.loads((other / "manifest.json").read_text())
+    manifest["dataset"]["hash"] = "0" * 64
+    (other / "manifest.json").write_text(json.dumps(manifest))
+    served = Loaded.of(int8_bundle, load_manifest(int8_bundle), threads=1)
+    with pytest.raises(BundleError, match="other models") as info:
+        _other_precision(served, None, other, threads=1, work_dir=tmp_path)
+    assert str(other / "manifest.json") in str(info.value)
+
+
+def test_missing_bundle_is_one_clear_error(tmp_path, capsys):
+    missing = tmp_path / "no-bundle"
+    assert cli_main(["bench", "--bundle", str(missing), "--out", str(tmp_path / "out"), "--quick"]) == 1
+    assert str(missing) in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_import_is_torch_free():
+    code = ("import sys, larpose.cli; p = larpose.cli.build_parser(); "
+            "a = p.parse_args(['bench', '--quick', '--repeats', '7', '--duration', '0.5']); "
+            "assert (a.repeats, a.duration, a.quick) == (7, 0.5, True), a; "
+            "bad = [m for m in ('torch', 'onnxruntime', 'bench.measure') if m in sys.modules]; "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True)
