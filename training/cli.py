@@ -42,6 +42,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--subset", type=_fraction, default=None,
                        help="train on this fraction of each scene's training frames (e.g. 0.3)")
     train.add_argument("--seed", type=int, default=0, help="seed of the subset, the pairs and training")
+    train.add_argument("--threads", type=int, default=None,
+                       help="torch CPU threads (default: the profile's num_threads)")
     train.add_argument("--overwrite", action="store_true", help="retrain stages whose checkpoints exist")
     train.set_defaults(handler=_train)
 
@@ -51,7 +53,8 @@ def _train(args: argparse.Namespace) -> int:
         raise MissingExtraError("train", "torch")
     from training.profiles import get_profile
 
-    profile = get_profile(args.profile, seed=args.seed)
+    overrides = {"seed": args.seed} if args.threads is None else {"seed": args.seed, "num_threads": args.threads}
+    profile = get_profile(args.profile, **overrides)
     stages = CHAIN if args.stage == "all" else (args.stage,)
     for stage in stages:
         module = importlib.import_module(f"training.train_{stage}")
