@@ -2,7 +2,8 @@
 
 Loss: CameraPoseLoss (learnable s_x, s_q) on the pose decoded from the ground-truth scene's latents,
 plus the scene NLL. Train transform with augmentation; evaluated on the test split with the argmax
-scene. Writes RUN_DIR/apr.pt and RUN_DIR/apr_metrics.json.
+scene (the same pass fills the test-split APR cache, training.apr_cache). Writes RUN_DIR/apr.pt,
+RUN_DIR/apr_metrics.json and RUN_DIR/cache/apr_latents_test.pt.
 """
 
 from __future__ import annotations
@@ -14,11 +15,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from larpose.pose import normalize_quat
 from models.losses import CameraPoseLoss, scene_nll_loss
 from models.ms_transformer import MSTransformer, MSTransformerConfig
+from training.apr_cache import compute_apr_latents, write_apr_latents
 from training.checkpoint import load_checkpoint
 from training.datasets import FrameImages, epoch_batches, load_dataset
-from training.evaluate import headline, localize_frames, score
+from training.evaluate import headline, score
 from training.loop import (
     existing_final,
     finish_stage,
@@ -88,8 +91,11 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
         step=step,
     )
     test_images = FrameImages(data_dir, test.labels, profile.image)
-    estimates = localize_frames(model, None, test_images, np.arange(len(test)), 0, profile.eval_batch_size,
-                                desc="apr test")
+    latents = compute_apr_latents(model, test_images, test, profile.eval_batch_size, desc="apr test")
+    t, q = latents["pose_pred"][:, :3], normalize_quat(latents["pose_pred"][:, 3:].astype(np.float64))
+    estimates = {"apr": np.concatenate([t, q], axis=-1).astype(np.float64), "scene": latents["scene_pred"]}
     metrics = {"test": score(estimates, test, scene_list)}
     log.info("apr test: mean of medians %.3f m, %.2f deg", *headline(metrics["test"])["apr"])
-    return finish_stage(run_dir, NAME, result, metrics, time.perf_counter() - start)
+    final = finish_stage(run_dir, NAME, result, metrics, time.perf_counter() - start)
+    write_apr_latents(run_dir, "test", test, profile, latents)  # the PAE stage evaluates on these
+    return final

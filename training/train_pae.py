@@ -2,15 +2,14 @@
 ``main_learn_multiscene_pose_encoding.py``, research notes §1.5).
 
 The frozen APR's outputs over the training images (test transform, no augmentation, as the
-reference) are computed once and cached in RUN_DIR/cache/; the PAE then trains on the cache.
+reference) are computed once and cached in RUN_DIR/cache/ (training.apr_cache); the PAE then
+trains on the cache.
 Loss: MSE(z_x, z_x^APR) + MSE(z_q, z_q^APR) + pae_pose_loss_weight * CameraPoseLoss(APR heads(z), GT),
 the heads frozen but passing gradients to the PAE. Writes RUN_DIR/pae.pt and pae_metrics.json.
 """
 
 from __future__ import annotations
 
-import hashlib
-import io
 import logging
 import time
 from pathlib import Path
@@ -18,19 +17,15 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
-
-from larpose.fsio import atomic_write_bytes
 
 from models.losses import CameraPoseLoss
-from models.ms_transformer import MSTransformer
 from models.pose_autoencoder import PAEConfig, PoseAutoEncoder
+from training.apr_cache import apr_latents
 from training.checkpoint import load_checkpoint
-from training.datasets import FrameImages, Split, epoch_batches, inference_batches, load_dataset
+from training.datasets import epoch_batches, load_dataset
 from training.evaluate import evaluate_pae, headline
 from training.loop import (
     existing_final,
-    file_sha256,
     finish_stage,
     parent_record,
     run_epochs,
@@ -43,58 +38,6 @@ from training.train_apr import load_apr
 
 log = logging.getLogger(__name__)
 NAME = "pae"
-LATENT_KEYS = ("pose_pred", "scene_pred", "z_x_pred", "z_q_pred", "z_x_gt", "z_q_gt")
-
-
-@torch.no_grad()
-def compute_apr_latents(apr: MSTransformer, images: FrameImages, split: Split, batch_size: int,
-                        desc: str = "apr latents") -> dict[str, np.ndarray]:
-    """The frozen APR over every frame of `split` (test transform):
-    pose_pred (N, 7) raw pose of the argmax scene, scene_pred (N,) int64, z_*_pred (N, d) that
-    scene's latents, z_*_gt (N, d) the ground-truth scene's latents (float32)."""
-    apr.eval()
-    chunks: dict[str, list[np.ndarray]] = {k: [] for k in LATENT_KEYS}
-    gt = torch.from_numpy(split.scene_ids)
-    for rows in tqdm(inference_batches(len(split), batch_size), desc=desc, unit="batch", leave=False):
-        latents = apr.encode(images.test_batch(rows))
-        pred = latents.scene_logp.argmax(dim=1)
-        for suffix, scene in (("pred", pred), ("gt", gt[rows])):
-            index = scene[:, None, None].expand(-1, 1, latents.latent_x_all.shape[-1])
-            z_x = torch.gather(latents.latent_x_all, 1, index)[:, 0]
-            z_q = torch.gather(latents.latent_q_all, 1, index)[:, 0]
-            chunks[f"z_x_{suffix}"].append(z_x.numpy())
-            chunks[f"z_q_{suffix}"].append(z_q.numpy())
-            if suffix == "pred":
-                chunks["pose_pred"].append(apr.forward_heads(z_x, z_q).numpy())
-        chunks["scene_pred"].append(pred.numpy())
-    return {k: np.concatenate(v) for k, v in chunks.items()}
-
-
-def _cache_key(apr_path: Path, split: Split, profile: Profile) -> str:
-    digest = hashlib.sha256(file_sha256(apr_path).encode())
-    digest.update("\n".join(split.labels.img_path.tolist()).encode())
-    digest.update(repr((profile.image.resize, profile.image.crop, profile.image.mean, profile.image.std)).encode())
-    return digest.hexdigest()
-
-
-def apr_latents(run_dir: Path, split_name: str, apr: MSTransformer, data_dir: Path, split: Split,
-                profile: Profile) -> dict[str, np.ndarray]:
-    """compute_apr_latents, cached in RUN_DIR/cache/apr_latents_<split>.pt (keyed by the APR
-    checkpoint's sha256, the frames and the input size; recomputed when any differs)."""
-    path = run_dir / "cache" / f"apr_latents_{split_name}.pt"
-    key = _cache_key(run_dir / "apr.pt", split, profile)
-    if path.is_file():
-        cached = torch.load(path, map_location="cpu", weights_only=True)
-        if cached.get("key") == key:
-            return {k: cached[k].numpy() for k in LATENT_KEYS}
-    images = FrameImages(data_dir, split.labels, profile.image)
-    latents = compute_apr_latents(apr, images, split, profile.eval_batch_size, desc=f"apr latents ({split_name})")
-    buffer = io.BytesIO()
-    torch.save(dict({k: torch.from_numpy(v) for k, v in latents.items()}, key=key), buffer)
-    atomic_write_bytes(path, buffer.getvalue())
-    return latents
-
-
 def load_pae(path: Path) -> PoseAutoEncoder:
     ckpt = load_checkpoint(path, "pae")
     pae = PoseAutoEncoder(PAEConfig(**ckpt["model_config"]))

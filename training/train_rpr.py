@@ -52,7 +52,8 @@ from training.pairs import (
 )
 from training.profiles import PerturbationConfig, Profile
 from training.train_apr import load_apr
-from training.train_pae import apr_latents, load_pae
+from training.apr_cache import apr_latents
+from training.train_pae import load_pae
 
 log = logging.getLogger(__name__)
 NAME = "rpr"

@@ -21,7 +21,8 @@ from training.checkpoint import REQUIRED_KEYS, dataset_hash, load_checkpoint  # 
 from training.datasets import load_dataset  # noqa: E402
 from training.evaluate import evaluate_pae  # noqa: E402
 from training.profiles import SMOKE  # noqa: E402
-from training.train_pae import apr_latents, load_pae  # noqa: E402
+from training.apr_cache import apr_latents  # noqa: E402
+from training.train_pae import load_pae  # noqa: E402
 from training.train_rpr import load_rpr  # noqa: E402
 
 STAGE_KINDS = {"apr": "apr", "pae": "pae", "rpr": "pae_rpr", "image_rpr": "image_rpr",

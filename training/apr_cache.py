@@ -1,0 +1,85 @@
+"""Cached outputs of a frozen APR over a split (test transform), shared by the stages after it.
+
+RUN_DIR/cache/apr_latents_<split>.pt holds, per frame: the argmax-scene pose estimate and scene,
+that scene's latents, and the ground-truth scene's latents. The key (sha256 of RUN_DIR/apr.pt, the
+frame list, the input size) decides whether a cache is still valid.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from larpose.fsio import atomic_write_bytes
+from models.ms_transformer import MSTransformer
+from training.datasets import FrameImages, Split, inference_batches
+from training.loop import file_sha256
+from training.profiles import Profile
+
+LATENT_KEYS = ("pose_pred", "scene_pred", "z_x_pred", "z_q_pred", "z_x_gt", "z_q_gt")
+
+
+@torch.no_grad()
+def compute_apr_latents(apr: MSTransformer, images: FrameImages, split: Split, batch_size: int,
+                        desc: str = "apr latents") -> dict[str, np.ndarray]:
+    """The frozen APR over every frame of `split` (test transform):
+    pose_pred (N, 7) raw pose of the argmax scene, scene_pred (N,) int64, z_*_pred (N, d) that
+    scene's latents, z_*_gt (N, d) the ground-truth scene's latents (float32)."""
+    apr.eval()
+    chunks: dict[str, list[np.ndarray]] = {k: [] for k in LATENT_KEYS}
+    gt = torch.from_numpy(split.scene_ids)
+    for rows in tqdm(inference_batches(len(split), batch_size), desc=desc, unit="batch", leave=False):
+        latents = apr.encode(images.test_batch(rows))
+        pred = latents.scene_logp.argmax(dim=1)
+        for suffix, scene in (("pred", pred), ("gt", gt[rows])):
+            index = scene[:, None, None].expand(-1, 1, latents.latent_x_all.shape[-1])
+            z_x = torch.gather(latents.latent_x_all, 1, index)[:, 0]
+            z_q = torch.gather(latents.latent_q_all, 1, index)[:, 0]
+            chunks[f"z_x_{suffix}"].append(z_x.numpy())
+            chunks[f"z_q_{suffix}"].append(z_q.numpy())
+            if suffix == "pred":
+                chunks["pose_pred"].append(apr.forward_heads(z_x, z_q).numpy())
+        chunks["scene_pred"].append(pred.numpy())
+    return {k: np.concatenate(v) for k, v in chunks.items()}
+
+
+def cache_key(apr_path: Path, split: Split, profile: Profile) -> str:
+    """sha256 of the APR checkpoint, the frames and the input size (what the latents depend on)."""
+    digest = hashlib.sha256(file_sha256(apr_path).encode())
+    digest.update("\n".join(split.labels.img_path.tolist()).encode())
+    digest.update(repr((profile.image.resize, profile.image.crop, profile.image.mean, profile.image.std)).encode())
+    return digest.hexdigest()
+
+
+def apr_latents(run_dir: Path, split_name: str, apr: MSTransformer, data_dir: Path, split: Split,
+                profile: Profile) -> dict[str, np.ndarray]:
+    """compute_apr_latents, cached in RUN_DIR/cache/apr_latents_<split>.pt (keyed by the APR
+    checkpoint's sha256, the frames and the input size; recomputed when any differs)."""
+    path = cache_path(run_dir, split_name)
+    key = cache_key(run_dir / "apr.pt", split, profile)
+    if path.is_file():
+        cached = torch.load(path, map_location="cpu", weights_only=True)
+        if cached.get("key") == key:
+            return {k: cached[k].numpy() for k in LATENT_KEYS}
+    images = FrameImages(data_dir, split.labels, profile.image)
+    latents = compute_apr_latents(apr, images, split, profile.eval_batch_size, desc=f"apr latents ({split_name})")
+    write_apr_latents(run_dir, split_name, split, profile, latents)
+    return latents
+
+
+def cache_path(run_dir: Path, split_name: str) -> Path:
+    return run_dir / "cache" / f"apr_latents_{split_name}.pt"
+
+
+def write_apr_latents(run_dir: Path, split_name: str, split: Split, profile: Profile,
+                      latents: dict[str, np.ndarray]) -> Path:
+    """Store latents of RUN_DIR/apr.pt over `split` atomically, keyed as apr_latents reads them."""
+    buffer = io.BytesIO()
+    key = cache_key(run_dir / "apr.pt", split, profile)
+    torch.save(dict({k: torch.from_numpy(v) for k, v in latents.items()}, key=key), buffer)
+    return atomic_write_bytes(cache_path(run_dir, split_name), buffer.getvalue())
