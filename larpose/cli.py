@@ -18,6 +18,7 @@ from larpose.errors import LarposeError
 COMMAND_MODULES = (
     "larpose.data.cli",
     "training.cli",
+    "training.experiments_cli",
     "export.cli",
     "service.cli",
     "bench.cli",

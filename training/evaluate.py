@@ -1,9 +1,12 @@
 """The torch reference pipeline, per frame: APR estimate, then PAE-based RPR refinement.
 
 ``localize_frames`` is the pipeline a bundle must reproduce: the APR estimates the pose and the
-scene (argmax, ground truth hidden); each refinement iteration recomputes the query's image latents
-(the APR's in "shared" mode, the RPR's own MS-Transformer in "paper" mode) and applies one
-``refine_step`` from the current estimate, as the reference's test loop does. Scores come from
+scene (argmax, ground truth hidden); the query's image latents (the APR's in "shared" mode, the
+RPR's own MS-Transformer in "paper" mode) are computed once (the reference recomputes them every
+iteration; in eval mode that gives the same numbers) and each iteration applies one ``refine_step``
+from the current estimate, as the reference's test loop does. With a pose database (the training
+labels) it also runs the paper's Table 3 variant: the refinement starts from the training pose
+nearest the APR estimate (``retrieve_nearest``) instead of the estimate itself. Scores come from
 ``larpose.metrics`` (median errors per scene, mean of medians, recalls).
 """
 
@@ -31,39 +34,83 @@ def _unit_pose(pose_b7: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def localize_batch(apr: MSTransformer, rpr: PAERPR | None, img_b3hw: torch.Tensor,
-                   iterations: int) -> tuple[list[torch.Tensor], torch.Tensor]:
-    """([APR pose, after 1 refinement, ..., after `iterations`] each (B, 7) unit q, scene (B,) int64)."""
+def query_latents(apr: MSTransformer, rpr: PAERPR, img_b3hw: torch.Tensor,
+                  scene_b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The refiner's image latents (z_x (B, d), z_q (B, d)) of the query in scene_b: the APR's own
+    ("shared") or the RPR's fine-tuned MS-Transformer's ("paper")."""
+    if rpr.config.visual_encoder == "shared":
+        out = apr(img_b3hw, scene_b)
+        return out.latent_x, out.latent_q
+    return rpr.encode_image(img_b3hw, scene_b)
+
+
+@torch.no_grad()
+def refine_iterations(rpr: PAERPR, latents: tuple[torch.Tensor, torch.Tensor], start_b7: torch.Tensor,
+                      scene_b: torch.Tensor, iterations: int) -> list[torch.Tensor]:
+    """[pose after 1, ..., after `iterations` refine_steps from start_b7], each (B, 7) unit q
+    (refine_step normalises the q it is given)."""
+    pose = start_b7
+    poses = []
+    for _ in range(iterations):
+        pose = rpr.refine_step(latents[0], latents[1], pose, scene_b)
+        poses.append(pose)
+    return poses
+
+
+@torch.no_grad()
+def _localize_batch(apr: MSTransformer, rpr: PAERPR | None, img_b3hw: torch.Tensor, iterations: int):
+    """localize_batch plus the query latents it refined with (None without refinement)."""
     out = apr(img_b3hw)
     scene = out.scene
     pose = _unit_pose(out.pose)
-    poses = [pose]
-    for _ in range(iterations if rpr is not None else 0):
-        if rpr.config.visual_encoder == "shared":
-            again = apr(img_b3hw, scene)
-            z_x, z_q = again.latent_x, again.latent_q
-        else:
-            z_x, z_q = rpr.encode_image(img_b3hw, scene)
-        pose = rpr.refine_step(z_x, z_q, pose, scene)
-        poses.append(pose)
+    if rpr is None or iterations == 0:
+        return [pose], scene, None
+    latents = query_latents(apr, rpr, img_b3hw, scene)
+    return [pose] + refine_iterations(rpr, latents, pose, scene, iterations), scene, latents
+
+
+def localize_batch(apr: MSTransformer, rpr: PAERPR | None, img_b3hw: torch.Tensor,
+                   iterations: int) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """([APR pose, after 1 refinement, ..., after `iterations`] each (B, 7) unit q, scene (B,) int64)."""
+    poses, scene, _ = _localize_batch(apr, rpr, img_b3hw, iterations)
     return poses, scene
 
 
+NEAREST_ROW = "nearest_row"
+"""Key of localize_frames' output holding the database row each nearest-pose refinement started from."""
+NON_POSE_KEYS = ("scene", NEAREST_ROW)
+
+
 def localize_frames(apr: MSTransformer, rpr: PAERPR | None, images: FrameImages, rows: np.ndarray,
-                    iterations: int, batch_size: int, desc: str = "localize") -> dict[str, np.ndarray]:
+                    iterations: int, batch_size: int, desc: str = "localize", *,
+                    nearest_db: Split | None = None) -> dict[str, np.ndarray]:
     """Per-frame estimates of the frames `rows`: {"apr": (N, 7), "refined_1": ..., "scene": (N,)}.
 
-    Models are put in eval mode. Poses are float64 [t, unit q w >= 0]."""
+    With `nearest_db` (and an RPR), also "nearest" (N, 7), the database pose nearest each APR
+    estimate within its estimated scene, "nearest_refined_1".. (refinements started from it) and
+    "nearest_row" (N,) its row in `nearest_db`. Models are put in eval mode. Poses are float64
+    [t, unit q w >= 0]."""
     apr.eval()
     if rpr is not None:
         rpr.eval()
-    names = ["apr"] + [f"refined_{i}" for i in range(1, (iterations if rpr is not None else 0) + 1)]
-    chunks: dict[str, list[np.ndarray]] = {n: [] for n in names + ["scene"]}
+    steps = iterations if rpr is not None else 0
+    names = ["apr"] + [f"refined_{i}" for i in range(1, steps + 1)]
+    nearest_names = ["nearest"] + [f"nearest_refined_{i}" for i in range(1, steps + 1)]
+    with_nearest = nearest_db is not None and steps > 0
+    keys = names + (nearest_names + [NEAREST_ROW] if with_nearest else []) + ["scene"]
+    chunks: dict[str, list[np.ndarray]] = {n: [] for n in keys}
     for batch in tqdm(inference_batches(len(rows), batch_size), desc=desc, unit="batch", leave=False):
-        poses, scene = localize_batch(apr, rpr, images.test_batch(rows[batch]), iterations)
+        poses, scene, latents = _localize_batch(apr, rpr, images.test_batch(rows[batch]), steps)
         for name, pose in zip(names, poses):
             chunks[name].append(pose.double().numpy())
         chunks["scene"].append(scene.numpy())
+        if with_nearest:
+            db_rows = retrieve_nearest(poses[0].double().numpy(), scene.numpy(), nearest_db)
+            start = torch.from_numpy(nearest_db.poses[db_rows])
+            chain = [_unit_pose(start)] + refine_iterations(rpr, latents, start, scene, steps)
+            for name, pose in zip(nearest_names, chain):
+                chunks[name].append(pose.double().numpy())
+            chunks[NEAREST_ROW].append(db_rows)
     return {k: np.concatenate(v) if v else np.zeros((0, 7)) for k, v in chunks.items()}
 
 
@@ -71,7 +118,7 @@ def score(estimates: dict[str, np.ndarray], split: Split, scene_list: SceneList)
     """{method: summarize_by_scene(...) + "scene_accuracy"} against the split's ground truth."""
     out = {}
     for name, pose in estimates.items():
-        if name == "scene":
+        if name in NON_POSE_KEYS:
             continue
         pos, rot = pose_errors(pose[:, :3], pose[:, 3:], split.labels.t, split.labels.q)
         out[name] = summarize_by_scene(split.labels.scene, pos, rot, scene_order=scene_list.names)

@@ -1,0 +1,179 @@
+"""``larpose eval RUN_DIR --data DIR``: score a trained run on one split, frame by frame.
+
+Loads RUN_DIR/apr.pt and rpr.pt (one run: trained on this dataset's scenes and labels, rpr.pt
+built on these very apr.pt and pae.pt) and runs ``training.evaluate.localize_frames`` over the
+split (test transform, ground-truth scene hidden): the APR alone, 1..N refinements from the APR
+estimate, and the paper's Table 3 variant, refinements from the training pose nearest the APR
+estimate (the database is the training labels the run was trained on, its subset included).
+Without rpr.pt only ``iterations=0`` (the APR alone) is possible. Writes into RUN_DIR/eval/ (or
+`out`), atomically:
+
+- ``<split>_frames.csv``: one row per frame: image, scene, estimated scene, ground truth, and per
+  method its pose and errors (a localization failure is an infinite error, never dropped);
+- ``<split>_summary.json``: per method the per-scene and all-frame summaries and the mean over
+  scenes of the per-scene medians (``larpose.metrics`` via ``training.evaluate.score``), the scene
+  accuracy, what was evaluated (checkpoint sha256s, dataset hash, iterations) and the duration.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from larpose.data.scene_list import SceneList
+from larpose.errors import CheckpointError
+from larpose.fsio import atomic_write_json, atomic_write_text
+from larpose.metrics import pose_errors
+from models.ms_transformer import MSTransformer
+from models.pae_rpr import PAERPR
+from training.checkpoint import check_same_dataset, dataset_hash, dataset_info, load_checkpoint, versions
+from training.datasets import FrameImages, Split, load_dataset
+from training.evaluate import NEAREST_ROW, NON_POSE_KEYS, headline, localize_frames, score
+from training.loop import file_sha256, parent_record, torch_threads
+from training.train_apr import load_apr
+from training.train_rpr import load_rpr
+from training.transforms import ColorJitterConfig, ImageConfig
+
+log = logging.getLogger(__name__)
+
+SplitName = Literal["train", "test"]
+POSE_COLUMNS = ("t1", "t2", "t3", "q1", "q2", "q3", "q4")
+"""Pose columns as in the label CSVs: camera centre in world (m), camera-to-world q, w first."""
+POSITION_SUFFIX, ORIENTATION_SUFFIX = "position_error_m", "orientation_error_deg"
+
+
+def frames_csv_name(split: str) -> str:
+    return f"{split}_frames.csv"
+
+
+def summary_json_name(split: str) -> str:
+    return f"{split}_summary.json"
+
+
+@dataclass(frozen=True)
+class LoadedRun:
+    """The models of a run and what they were trained with. rpr is None when rpr.pt is absent."""
+
+    apr: MSTransformer
+    rpr: PAERPR | None
+    image: ImageConfig
+    subset: float | None
+    seed: int
+    batch_size: int
+    checkpoints: dict[str, str]  # file name -> sha256
+
+
+def load_run(run_dir: Path, data_dir: Path, scene_list: SceneList, with_rpr: bool) -> LoadedRun:
+    """The APR (and RPR) of RUN_DIR; CheckpointError unless they belong to this dataset and each other."""
+    apr_path = run_dir / "apr.pt"
+    apr_ckpt = load_checkpoint(apr_path, "apr")
+    check_same_dataset(apr_ckpt, apr_path, list(scene_list.names), dataset_hash(data_dir))
+    checkpoints = {"apr.pt": file_sha256(apr_path)}
+    rpr = None
+    if with_rpr:
+        rpr_path = run_dir / "rpr.pt"
+        if not rpr_path.is_file():
+            raise CheckpointError(rpr_path, "missing: train the rpr stage first (larpose train rpr), "
+                                            "or evaluate the APR alone with --iterations 0")
+        recorded = load_checkpoint(rpr_path, "pae_rpr").get("parents")
+        if recorded != parent_record(run_dir, "apr", "pae"):
+            raise CheckpointError(rpr_path, "was trained from other apr.pt/pae.pt files than those in its run folder")
+        rpr = load_rpr(rpr_path)
+        checkpoints["pae.pt"] = recorded["pae"]["sha256"]
+        checkpoints["rpr.pt"] = file_sha256(rpr_path)
+    config = apr_ckpt["train_config"]
+    image = dict(config["image"])
+    image["jitter"] = ColorJitterConfig(**image["jitter"])
+    return LoadedRun(load_apr(apr_path), rpr, ImageConfig(**image), config["subset"], int(config["seed"]),
+                     int(config["eval_batch_size"]), checkpoints)
+
+
+def pose_methods(estimates: dict[str, np.ndarray]) -> list[str]:
+    """The pose estimates' names in output order (apr, refined_*, nearest, nearest_refined_*)."""
+    return [k for k in estimates if k not in NON_POSE_KEYS]
+
+
+def frames_table(estimates: dict[str, np.ndarray], split: Split, scene_list: SceneList,
+                 database: Split | None = None) -> tuple[list[str], list[list[str]]]:
+    """(header, rows) of the per-frame CSV. Floats are written with repr (exact round trip);
+    failures (non-finite or zero-q estimates) get the error inf."""
+    methods = pose_methods(estimates)
+    header = ["image", "scene", "scene_estimated"] + [f"gt_{c}" for c in POSE_COLUMNS]
+    columns: list[np.ndarray] = [split.labels.img_path, split.labels.scene,
+                                 np.asarray(scene_list.names)[estimates["scene"].astype(np.int64)]]
+    columns += [split.labels.t[:, i] for i in range(3)] + [split.labels.q[:, i] for i in range(4)]
+    for name in methods:
+        pose = estimates[name]
+        pos, rot = pose_errors(pose[:, :3], pose[:, 3:], split.labels.t, split.labels.q)
+        header += [f"{name}_{c}" for c in POSE_COLUMNS] + [f"{name}_{POSITION_SUFFIX}", f"{name}_{ORIENTATION_SUFFIX}"]
+        columns += [pose[:, i] for i in range(7)] + [pos, rot]
+    if NEAREST_ROW in estimates and database is not None:
+        header.append("nearest_image")
+        columns.append(database.labels.img_path[estimates[NEAREST_ROW]])
+    rows = [[_cell(column[i]) for column in columns] for i in range(len(split))]
+    return header, rows
+
+
+def _cell(value) -> str:
+    if isinstance(value, (float, np.floating)):
+        return repr(float(value))
+    return str(value)
+
+
+def write_frames_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[str]]) -> Path:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows(rows)
+    return atomic_write_text(path, buffer.getvalue())
+
+
+def main(run_dir: str | Path, data_dir: str | Path, *, iterations: int = 3, split: SplitName = "test",
+         out: str | Path | None = None, threads: int | None = None, batch_size: int | None = None) -> Path:
+    """Evaluate RUN_DIR on `split` of DIR; returns the summary JSON's path."""
+    if iterations < 0:
+        raise ValueError(f"iterations must be >= 0, got {iterations}")
+    if split not in ("train", "test"):
+        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+    run_dir, data_dir = Path(run_dir), Path(data_dir)
+    out_dir = Path(out) if out is not None else run_dir / "eval"
+    start = time.perf_counter()
+    scene_list = SceneList.for_dataset(data_dir)
+    run = load_run(run_dir, data_dir, scene_list, with_rpr=iterations > 0)
+    _, train, test = load_dataset(data_dir, run.subset, run.seed)
+    frames = test if split == "test" else train
+    with torch_threads(threads) if threads is not None else contextlib.nullcontext():
+        estimates = localize_frames(run.apr, run.rpr, FrameImages(data_dir, frames.labels, run.image),
+                                    np.arange(len(frames)), iterations, batch_size or run.batch_size,
+                                    desc=f"eval {split}", nearest_db=train)
+    metrics = score(estimates, frames, scene_list)
+    header, rows = frames_table(estimates, frames, scene_list, database=train)
+    csv_path = write_frames_csv(out_dir / frames_csv_name(split), header, rows)
+    for name, (pos, rot) in headline(metrics).items():
+        log.info("eval %s, %s: mean of medians %.3f m, %.2f deg", split, name, pos, rot)
+    summary = {
+        "run_dir": str(run_dir.resolve()),
+        "split": split,
+        "frames": len(frames),
+        "iterations": iterations,
+        "methods": metrics,
+        "headline": {k: {"position_m": p, "orientation_deg": r} for k, (p, r) in headline(metrics).items()},
+        "scene_accuracy": float(np.mean(estimates["scene"] == frames.scene_ids)) if len(frames) else float("nan"),
+        "nearest_database": {"split": "train", "frames": len(train), "subset": run.subset, "seed": run.seed},
+        "frames_csv": csv_path.name,
+        "checkpoints": run.checkpoints,
+        "dataset": dataset_info(data_dir),
+        "image": {"resize": run.image.resize, "crop": run.image.crop},
+        "versions": versions(),
+        "seconds": time.perf_counter() - start,
+    }
+    return atomic_write_json(out_dir / summary_json_name(split), summary)

@@ -1,0 +1,625 @@
+"""The reproduction report: OUT/paper-reproduction.md and OUT/figures/*.png, from result files only.
+
+Reads what ``training.reproduce`` leaves (OUT/runs/<experiment>/results.json, the 100 % run's
+per-frame CSV, OUT/runs/invocations.json, OUT/runtime.json); imports no torch, so the report can
+be regenerated anywhere (``larpose reproduce --report-only``). Every number of ours comes from
+those files; the paper's 7Scenes numbers stand beside them (``PAPER``, with their sources), and
+each comparison sentence is computed from both (``Finding``). Sections whose runs are missing say
+which command fills them.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from larpose.fsio import atomic_write_bytes, atomic_write_text
+from larpose.metrics import cdf
+
+REPORT_NAME = "paper-reproduction.md"
+FIGURES_DIR = "figures"
+RUNS_DIR = "runs"
+RESULTS_NAME = "results.json"
+INVOCATIONS_NAME = "invocations.json"
+RUNTIME_NAME = "runtime.json"
+CDF_LIMITS = (0.3, 20.0)
+"""The paper truncates its CDFs at 0.3 m and 20 degrees."""
+
+PAPER_SOURCE = "Shavit & Keller, ICCVW 2025 (shared/seed)"
+README_SOURCE = "PAE repository README (shared/research/reference-code.md §5.3)"
+PAPER = {
+    # Table 1: median position/orientation errors (m / deg), image-based vs PAE-based RPR.
+    "table1": {"ResNet34": ((0.22, 9.53), (0.24, 9.38)), "ResNet50": ((0.22, 9.75), (0.23, 9.45)),
+               "EfficientNet-B0": ((0.21, 9.36), (0.22, 8.77))},
+    # Table 2: mean of medians, (MS-Transformer, with PAE-based RPR) per training fraction.
+    "table2": {1.0: ((0.18, 7.28), (0.17, 6.69)), 0.7: ((0.18, 7.56), (0.18, 7.28)),
+               0.5: ((0.18, 7.73), (0.18, 7.32)), 0.3: ((0.20, 8.16), (0.19, 7.62))},
+    "table2_readme": {1.0: ((0.18, 7.28), (0.17, 6.69)), 0.7: ((0.19, 7.41), (0.18, 7.10)),
+                      0.5: ((0.19, 7.73), (0.18, 6.89)), 0.3: ((0.20, 8.19), (0.19, 7.12))},
+    # Table 3: iterations from the APR estimate, and the nearest training pose as the start.
+    "table3": {"nearest": (0.18, 7.03), 1: (0.17, 6.71), 2: (0.17, 6.70), 3: (0.17, 6.69)},
+    # Table 4: RPR encoder layers.
+    "table4": {2: (0.17, 6.71), 4: (0.17, 6.86), 6: (0.18, 6.75), 8: (0.18, 7.10)},
+    # Runtime section: per-iteration time and model size on a GTX 1080.
+    "runtime": {"iteration_ms": 37.0, "model_mb": 86.0},
+}
+APR_METHOD = "apr"
+ABLATIONS = {
+    "encoder": ("Visual encoder of the RPR", ("shared", "paper")),
+    "pairs": ("Training pairs of the RPR", ("camnet", "perturbed", "both")),
+    "pae_input": ("What the PAE reads in distillation", ("ground_truth", "apr_estimate")),
+}
+
+
+def read_json(path: str | Path) -> Any:
+    return json.loads(Path(path).read_text())
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One computed comparison: agrees is True/False against the paper's trend, None if informational."""
+
+    topic: str
+    text: str
+    agrees: bool | None = None
+
+
+@dataclass(frozen=True)
+class Results:
+    """Everything the report reads. runs: experiment name -> results.json, in experiment order."""
+
+    out_dir: Path
+    runs: dict[str, dict]
+    invocations: list[dict]
+    runtime: dict | None
+
+    def rows(self, section: str) -> list[tuple[str, dict]]:
+        """(row label, results) of the runs filling `section`, in run order."""
+        return [(label, r) for r in self.runs.values() for s, label in r["experiment"]["rows"] if s == section]
+
+    def row(self, section: str, label: str) -> dict | None:
+        return next((r for lab, r in self.rows(section) if lab == label), None)
+
+
+def load_results(out_dir: str | Path) -> Results:
+    out_dir = Path(out_dir)
+    runs_dir = out_dir / RUNS_DIR
+    runs = {}
+    for path in sorted(runs_dir.glob(f"*/{RESULTS_NAME}")) if runs_dir.is_dir() else []:
+        result = read_json(path)
+        runs[result["experiment"]["name"]] = result
+    order = [e for inv in (read_json(runs_dir / INVOCATIONS_NAME) if (runs_dir / INVOCATIONS_NAME).is_file() else [])
+             for e in inv["experiments"]]
+    ranked = sorted(runs, key=lambda n: (order.index(n) if n in order else len(order), n))
+    invocations = read_json(runs_dir / INVOCATIONS_NAME) if (runs_dir / INVOCATIONS_NAME).is_file() else []
+    runtime = read_json(out_dir / RUNTIME_NAME) if (out_dir / RUNTIME_NAME).is_file() else None
+    return Results(out_dir, {n: runs[n] for n in ranked}, invocations, runtime)
+
+
+# Numbers ---------------------------------------------------------------------------------------
+
+def refined_method(result: dict) -> str:
+    return f"refined_{result['eval']['iterations']}"
+
+
+def mean_of_medians(result: dict, method: str) -> tuple[float, float]:
+    m = result["eval"]["methods"][method]["mean_of_medians"]
+    return m["position_m"], m["orientation_deg"]
+
+
+def baseline_headline(result: dict, method: str) -> tuple[float, float]:
+    m = result["baselines"][method]["mean_of_medians"]
+    return m["position_m"], m["orientation_deg"]
+
+
+def change_pct(new: float, old: float) -> float:
+    return 100.0 * (new - old) / old if old else math.inf
+
+
+def ours(pair: tuple[float, float]) -> str:
+    return f"{pair[0]:.3f} m / {pair[1]:.2f}°"
+
+
+def paper(pair: tuple[float, float]) -> str:
+    return f"{pair[0]:.2f} m / {pair[1]:.2f}°"
+
+
+def pct(value: float) -> str:
+    return f"{value:+.1f} %"
+
+
+def change_pair(new: tuple[float, float], old: tuple[float, float]) -> tuple[float, float]:
+    return change_pct(new[0], old[0]), change_pct(new[1], old[1])
+
+
+def changes(pair: tuple[float, float]) -> str:
+    return f"{pct(pair[0])} / {pct(pair[1])}"
+
+
+def _sign(value: float, tie: float = 1e-9) -> int:
+    return 0 if abs(value) <= tie else (1 if value > 0 else -1)
+
+
+def same_direction(ours_change: float, paper_change: float) -> bool:
+    """Both lower, both higher, or the paper's tie (at its 2-decimal precision) and ours within 1 %."""
+    if _sign(paper_change) == 0:
+        return abs(ours_change) <= 1.0
+    return _sign(ours_change) == _sign(paper_change)
+
+
+def _both_directions(ours_change: tuple[float, float], paper_change: tuple[float, float]) -> bool:
+    return all(same_direction(a, b) for a, b in zip(ours_change, paper_change))
+
+
+def seconds(value: float | None) -> str:
+    if value is None:
+        return "-"
+    if value >= 3600:
+        return f"{value / 3600:.1f} h"
+    if value >= 60:
+        return f"{value / 60:.1f} min"
+    return f"{value:.1f} s"
+
+
+def mebibytes(n_bytes: float) -> str:
+    return f"{n_bytes / 2**20:.1f} MiB"
+
+
+def table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    return lines + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+
+
+def missing(section: str) -> list[str]:
+    return [f"_Not run yet: `larpose reproduce --data DIR --out OUT --only {section}`._", ""]
+
+
+# Sections ----------------------------------------------------------------------------------------
+
+def setup_section(results: Results) -> list[str]:
+    lines = ["## Setup", ""]
+    if results.invocations:
+        last = results.invocations[-1]
+        data = last["dataset"]
+        lines += [
+            f"- Dataset: `{data['dir']}`, labels hash `{data['hash']}`: {len(data['scenes'])} scenes "
+            f"({', '.join(data['scenes'])}), {data['train_frames']} training and {data['test_frames']} test frames.",
+            f"- Profile `{last['profile']}`, {last['iterations']} refinement iterations, "
+            + (f"seeds 0..{last['seeds'] - 1}" if last["seeds"] > 1 else "seed 0") + " for Table 2.",
+            f"- Machine: {last['machine']['platform']}, {last['machine']['cpus']} CPUs, "
+            f"{last['machine']['torch_threads']} torch threads; versions "
+            + ", ".join(f"{k} {v}" for k, v in last["versions"].items()) + ".",
+            "",
+            "Commands that produced these results (OUT/runs/invocations.json):",
+            "",
+        ]
+        lines += table(["command", "started (UTC)", "finished (UTC)", "wall"],
+                       [[f"`{inv['command']}`", inv["started_utc"], inv.get("finished_utc", "-"),
+                         seconds(inv.get("wall_seconds"))] for inv in results.invocations])
+        lines.append("")
+    base = results.row("table3", "main") or next(iter(results.runs.values()), None)
+    if base is not None:
+        p = base["profile_config"]
+        rpr_steps = p["rpr"]["optim"]["max_steps_per_epoch"]
+        lines += [
+            f"Base recipe (`{base['profile']}`): input {p['image']['crop']} px crop of {p['image']['resize']} px; "
+            f"APR {p['apr']['layers']} encoder/decoder layers, {p['apr']['optim']['epochs']} epochs of batch "
+            f"{p['apr']['optim']['batch_size']}; PAE {p['pae']['optim']['epochs']} epochs, reading "
+            f"`{p['pae']['pae_input']}`; RPR {p['rpr']['model']['num_layers']} layers, "
+            f"`{p['rpr']['model']['visual_encoder']}` visual encoder, `{p['rpr']['pairs']}` pairs, "
+            f"{p['rpr']['optim']['epochs']} epochs of " + (f"at most {rpr_steps} steps of " if rpr_steps else "batch ")
+            + f"{p['rpr']['optim']['batch_size']}.",
+            "",
+        ]
+    rows = []
+    for name, r in results.runs.items():
+        e = r["experiment"]
+        stage_s = ", ".join(f"{k} {seconds(v['seconds'])}" for k, v in r["stages"].items())
+        rows.append([f"`{name}`", e["description"], "all" if e["subset"] is None else f"{e['subset']:.0%}",
+                     e["seed"], ", ".join(f"{k}={v}" for k, v in e["overrides"].items()) or "-",
+                     f"{', '.join(e['reused'])} from `{e['reuse']}`" if e["reuse"] else "-",
+                     stage_s or "-", seconds(r.get("eval", {}).get("seconds")), seconds(r["wall_seconds"]),
+                     r["finished_utc"]])
+    if rows:
+        lines += ["Experiments (OUT/runs/<name>/results.json; durations are this machine's):", ""]
+        lines += table(["run", "what", "training frames", "seed", "overrides", "reused", "training",
+                        "eval", "wall", "finished (UTC)"], rows)
+        lines.append("")
+    return lines
+
+
+def table1_section(results: Results) -> tuple[list[str], list[Finding]]:
+    lines = ["## Table 1: image-based vs PAE-based relative pose regression", "",
+             "Both regress the relative pose from the query to the training frame whose pose is nearest the APR "
+             "estimate, once (the paper's protocol). Ours use an EfficientNet-Lite0 backbone; mean over scenes "
+             "of the per-scene median errors (the paper's Table 1 reports medians on 7Scenes).", ""]
+    result = results.row("table1", "main")
+    if result is None:
+        return lines + missing("table1"), []
+    image, pae, apr = (baseline_headline(result, m) for m in ("image_rpr", "concat_pae_rpr", "apr"))
+    rows = [["Lite0 (ours)", ours(image), ours(pae), ours(apr)]]
+    rows += [[f"{k} (paper)", paper(v[0]), paper(v[1]), "0.18 m / 7.28° (MS-Transformer)"]
+             for k, v in PAPER["table1"].items()]
+    lines += table(["visual encoder", "image-based", "PAE-based", "APR alone"], rows) + [""]
+    ours_change = change_pair(pae, image)
+    paper_image, paper_pae = PAPER["table1"]["EfficientNet-B0"]
+    paper_change = change_pair(paper_pae, paper_image)
+    findings = [
+        Finding("Table 1", f"PAE-based vs image-based RPR, position: {pct(ours_change[0])} "
+                f"(paper, EfficientNet-B0: {pct(paper_change[0])}, PAE-based slightly less accurate)",
+                same_direction(ours_change[0], paper_change[0])),
+        Finding("Table 1", f"PAE-based vs image-based RPR, orientation: {pct(ours_change[1])} "
+                f"(paper: {pct(paper_change[1])}, PAE-based more accurate)",
+                same_direction(ours_change[1], paper_change[1])),
+    ]
+    return lines, findings
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    v = np.asarray(values, dtype=np.float64)
+    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
+
+
+def table2_data(results: Results) -> dict[float, dict[str, list[tuple[float, float]]]]:
+    """{fraction: {"apr": [(pos, rot) per seed], "refined": [...]}} of the finished Table 2 runs."""
+    out: dict[float, dict[str, list[tuple[float, float]]]] = {}
+    for label, r in results.rows("table2"):
+        entry = out.setdefault(float(label), {"apr": [], "refined": []})
+        entry["apr"].append(mean_of_medians(r, APR_METHOD))
+        entry["refined"].append(mean_of_medians(r, refined_method(r)))
+    return dict(sorted(out.items(), reverse=True))
+
+
+def _spread(pairs: list[tuple[float, float]]) -> str:
+    (pm, ps), (rm, rs) = _mean_std([p for p, _ in pairs]), _mean_std([r for _, r in pairs])
+    if len(pairs) == 1:
+        return ours((pm, rm))
+    return f"{pm:.3f} ± {ps:.3f} m / {rm:.2f} ± {rs:.2f}° (n={len(pairs)})"
+
+
+def _means(pairs: list[tuple[float, float]]) -> tuple[float, float]:
+    return _mean_std([p for p, _ in pairs])[0], _mean_std([r for _, r in pairs])[0]
+
+
+def table2_section(results: Results) -> tuple[list[str], list[Finding]]:
+    lines = ["## Table 2: data efficiency", "",
+             "The APR (MS-Transformer) alone and refined by the PAE-based RPR, all three trained on a per-scene "
+             "random subset of the training frames (without replacement); mean over scenes of the per-scene "
+             "median errors, mean ± sample std over seeds where several ran.", ""]
+    data = table2_data(results)
+    if not data:
+        return lines + missing("table2"), []
+    rows = []
+    for fraction, entry in data.items():
+        ref = PAPER["table2"].get(fraction)
+        rows.append([f"{fraction:.0%}", _spread(entry["apr"]), _spread(entry["refined"]),
+                     changes(change_pair(_means(entry["refined"]), _means(entry["apr"]))),
+                     paper(ref[0]) if ref else "-", paper(ref[1]) if ref else "-"])
+    lines += table(["training frames", "APR (ours)", "refined (ours)", "change (ours)",
+                    "MS-Transformer (paper)", "with PAE-based RPR (paper)"], rows)
+    lines += ["", f"Paper numbers from its Table 2; the PAE README ({README_SOURCE}) lists slightly different "
+              "subset rows: " + "; ".join(f"{f:.0%} {paper(a)} → {paper(b)}" for f, (a, b) in
+                                           PAPER["table2_readme"].items() if f != 1.0) + ".", ""]
+    figure = data_efficiency_figure(data, results.out_dir)
+    lines += [f"![data efficiency]({figure})", ""]
+    findings = []
+    if 1.0 in data:
+        full = change_pair(_means(data[1.0]["refined"]), _means(data[1.0]["apr"]))
+        paper_full = change_pair(PAPER["table2"][1.0][1], PAPER["table2"][1.0][0])
+        for i, what in enumerate(("position", "orientation")):
+            findings.append(Finding("Table 2", f"with all training frames, refinement changes the mean median "
+                                    f"{what} error by {pct(full[i])} (paper: {pct(paper_full[i])})",
+                                    same_direction(full[i], paper_full[i])))
+    better = {f: [change_pct(_means(e["refined"])[i], _means(e["apr"])[i]) < 0 for i in (0, 1)]
+              for f, e in data.items()}
+    for i, what in enumerate(("position", "orientation")):
+        count = sum(b[i] for b in better.values())
+        paper_count = sum(PAPER["table2"][f][1][i] < PAPER["table2"][f][0][i] for f in data if f in PAPER["table2"])
+        ties = "; the others tie at its 2-decimal precision" if paper_count < len(data) else ""
+        findings.append(Finding("Table 2", f"refinement lowers the {what} error at {count} of {len(data)} training "
+                                f"fractions (paper: {paper_count} of {len(data)}{ties})", count >= paper_count))
+    if 1.0 in data and 0.3 in data:
+        apr_drop = change_pair(_means(data[0.3]["apr"]), _means(data[1.0]["apr"]))
+        ref_drop = change_pair(_means(data[0.3]["refined"]), _means(data[1.0]["refined"]))
+        p = PAPER["table2"]
+        findings.append(Finding("Table 2", "from 100 % to 30 % of the frames the APR's errors change by "
+                                f"{changes(apr_drop)} and the refined errors by {changes(ref_drop)} (paper: "
+                                f"{changes(change_pair(p[0.3][0], p[1.0][0]))} and "
+                                f"{changes(change_pair(p[0.3][1], p[1.0][1]))})"))
+        vs_full = change_pair(_means(data[0.3]["refined"]), _means(data[1.0]["apr"]))
+        findings.append(Finding("Table 2", "refined with 30 % of the frames vs the APR with all of them: "
+                                f"{changes(vs_full)} (paper: {changes(change_pair(p[0.3][1], p[1.0][0]))}, "
+                                "\"comparable performance with only 30 % of the data\")"))
+    return lines, findings
+
+
+def data_efficiency_figure(data: dict[float, dict[str, list]], out_dir: Path) -> str:
+    """figures/data_efficiency.png: mean of medians vs training fraction, ours and the paper's."""
+    fig = Figure(figsize=(9, 3.6))
+    fractions = sorted(data)
+    for i, (what, unit) in enumerate((("position", "m"), ("orientation", "deg"))):
+        ax = fig.add_subplot(1, 2, i + 1)
+        for key, label, style in (("apr", "APR (ours)", "o-"), ("refined", "refined (ours)", "s--")):
+            values = [[pair[i] for pair in data[f][key]] for f in fractions]
+            means = [np.mean(v) for v in values]
+            stds = [np.std(v, ddof=1) if len(v) > 1 else 0.0 for v in values]
+            ax.errorbar([100 * f for f in fractions], means, yerr=stds, fmt=style, capsize=3, label=label)
+        ax.set_xlabel("training frames (%)")
+        ax.set_ylabel(f"mean of median {what} error ({unit})")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("Data efficiency (ours, rendered benchmark)")
+    fig.tight_layout()
+    return _save(fig, out_dir, "data_efficiency.png")
+
+
+def _save(fig: Figure, out_dir: Path, name: str) -> str:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=100)
+    atomic_write_bytes(out_dir / FIGURES_DIR / name, buffer.getvalue())
+    return f"{FIGURES_DIR}/{name}"
+
+
+def read_frame_errors(path: Path, methods: Sequence[str]) -> dict[str, np.ndarray]:
+    """{"scene": (N,) str, "<method>_position_error_m": (N,), ...} from an eval frames CSV."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    out: dict[str, np.ndarray] = {"scene": np.array([r["scene"] for r in rows])}
+    for m in methods:
+        for suffix in ("position_error_m", "orientation_error_deg"):
+            out[f"{m}_{suffix}"] = np.array([float(r[f"{m}_{suffix}"]) for r in rows])
+    return out
+
+
+def figure_section(results: Results) -> tuple[list[str], list[Finding]]:
+    lines = ["## Figure: per-scene cumulative error distributions", ""]
+    result = results.row("figure", "main")
+    if result is None:
+        return lines + missing("figure"), []
+    method = refined_method(result)
+    run_dir = results.out_dir / RUNS_DIR / result["experiment"]["name"]
+    frames_csv = run_dir / result["eval"]["frames_csv"]
+    errors = read_frame_errors(frames_csv, (APR_METHOD, method))
+    scenes = list(result["eval"]["methods"][APR_METHOD]["scenes"])
+    figure = cdf_figure(errors, scenes, method, results.out_dir)
+    lines += [f"APR (red) and refined with {result['eval']['iterations']} iterations (dashed black), truncated at "
+              f"{CDF_LIMITS[0]} m and {CDF_LIMITS[1]:g}° as the paper's figure.", "", f"![cdf]({figure})", ""]
+    rows, wins = [], [0, 0]
+    for scene in scenes:
+        a = result["eval"]["methods"][APR_METHOD]["scenes"][scene]
+        b = result["eval"]["methods"][method]["scenes"][scene]
+        pair_a = (a["median_position_m"], a["median_orientation_deg"])
+        pair_b = (b["median_position_m"], b["median_orientation_deg"])
+        wins[0] += pair_b[0] < pair_a[0]
+        wins[1] += pair_b[1] < pair_a[1]
+        rows.append([scene, a["frames"], ours(pair_a), ours(pair_b), changes(change_pair(pair_b, pair_a)),
+                     f"{a['recall']['10cm_10deg']:.1%} → {b['recall']['10cm_10deg']:.1%}"])
+    lines += table(["scene", "test frames", "APR median", "refined median", "change", "within 10 cm, 10°"], rows)
+    lines.append("")
+    findings = [Finding("Figure", f"refinement lowers the median position error in {wins[0]} of {len(scenes)} "
+                        f"scenes and the median orientation error in {wins[1]} of {len(scenes)} (paper: "
+                        "\"consistently improves\" in all 7 scenes)", wins[0] == wins[1] == len(scenes))]
+    return lines, findings
+
+
+def cdf_figure(errors: dict[str, np.ndarray], scenes: Sequence[str], method: str, out_dir: Path) -> str:
+    """figures/cdf.png: one row per scene, position (left) and orientation (right) CDFs."""
+    fig = Figure(figsize=(8, 2.2 * len(scenes)))
+    for row, scene in enumerate(scenes):
+        mask = errors["scene"] == scene
+        for col, (suffix, upper, unit) in enumerate((("position_error_m", CDF_LIMITS[0], "m"),
+                                                     ("orientation_error_deg", CDF_LIMITS[1], "deg"))):
+            ax = fig.add_subplot(len(scenes), 2, 2 * row + col + 1)
+            for name, label, style in ((APR_METHOD, "APR", "r-"), (method, "refined", "k--")):
+                x, y = cdf(errors[f"{name}_{suffix}"][mask], upper)
+                ax.plot(x, y, style, label=label)
+            ax.set_xlim(0, upper)
+            ax.set_ylim(0, 1)
+            ax.set_title(f"{scene}: {suffix.split('_')[0]} ({unit})", fontsize=9)
+            ax.grid(alpha=0.3)
+            if row == 0 and col == 0:
+                ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    return _save(fig, out_dir, "cdf.png")
+
+
+def table3_section(results: Results) -> tuple[list[str], list[Finding]]:
+    lines = ["## Table 3: iterations and the nearest-training-pose start", "",
+             "From the APR estimate (no database) or from the training pose nearest the APR estimate (normalised "
+             "position distance + normalised quaternion distance within the estimated scene, as the reference's "
+             "get_closest_sample; needs the training poses as a database).", ""]
+    result = results.row("table3", "main")
+    if result is None:
+        return lines + missing("table3"), []
+    n = result["eval"]["iterations"]
+    methods = result["eval"]["methods"]
+    rows = [["APR estimate alone", "N", ours(mean_of_medians(result, APR_METHOD)), "0.18 m / 7.28°"],
+            ["nearest training pose alone", "Y", ours(mean_of_medians(result, "nearest")), "-"]]
+    for i in range(1, n + 1):
+        if f"nearest_refined_{i}" in methods and i in (1, n):
+            rows.append([f"nearest pose, i={i}", "Y", ours(mean_of_medians(result, f"nearest_refined_{i}")),
+                         paper(PAPER["table3"]["nearest"]) if i == 1 else "-"])
+    for i in range(1, n + 1):
+        ref = PAPER["table3"].get(i)
+        rows.append([f"i={i}", "N", ours(mean_of_medians(result, f"refined_{i}")), paper(ref) if ref else "-"])
+    lines += table(["reference pose", "database", "pose error (ours)", "paper"], rows)
+    lines += ["", "The paper does not say how many iterations its nearest-pose row uses; we compare it with i=1.", ""]
+    apr = mean_of_medians(result, APR_METHOD)
+    one = mean_of_medians(result, "refined_1")
+    last = mean_of_medians(result, f"refined_{n}")
+    near = mean_of_medians(result, "nearest_refined_1")
+    p = PAPER["table3"]
+    paper_apr = PAPER["table2"][1.0][0]
+    findings = []
+    step = change_pair(one, apr)
+    paper_step = change_pair(p[1], paper_apr)
+    findings.append(Finding("Table 3", f"one iteration changes the APR's errors by {changes(step)} "
+                            f"(paper: {changes(paper_step)})", _both_directions(step, paper_step)))
+    if n > 1:
+        more = change_pair(last, one)
+        paper_n = min(n, 3)
+        paper_more = change_pair(p[paper_n], p[1])
+        findings.append(Finding("Table 3", f"{n} iterations vs 1: {changes(more)} (paper, {paper_n} vs 1: "
+                                f"{changes(paper_more)}, \"minor\" further gains)", _both_directions(more, paper_more)))
+    start = change_pair(near, one)
+    paper_start = change_pair(p["nearest"], p[1])
+    findings.append(Finding("Table 3", f"starting from the nearest training pose instead of the APR estimate "
+                            f"(1 iteration): {changes(start)} (paper: {changes(paper_start)}, worse)",
+                            _both_directions(start, paper_start)))
+    vs_apr = change_pair(near, apr)
+    paper_vs_apr = change_pair(p["nearest"], paper_apr)
+    findings.append(Finding("Table 3", f"the nearest-pose start vs the APR alone: {changes(vs_apr)} (paper: "
+                            f"{changes(paper_vs_apr)}, still better than the APR)",
+                            _both_directions(vs_apr, paper_vs_apr)))
+    return lines, findings
+
+
+def table4_section(results: Results) -> tuple[list[str], list[Finding]]:
+    lines = ["## Table 4: RPR encoder layers", "",
+             "RPR stage only, on the 100 % run's APR and PAE; mean of medians after the run's refinement "
+             "iterations.", ""]
+    rows_in = sorted(((int(label), r) for label, r in results.rows("table4")), key=lambda t: t[0])
+    if not rows_in:
+        return lines + missing("table4"), []
+    values = {layers: mean_of_medians(r, refined_method(r)) for layers, r in rows_in}
+    rows = [[layers, ours(values[layers]), paper(PAPER["table4"][layers]) if layers in PAPER["table4"] else "-",
+             seconds(r["stages"].get("rpr", {}).get("seconds"))] for layers, r in rows_in]
+    lines += table(["layers", "pose error (ours)", "paper", "RPR training"], rows) + [""]
+    best_rot = min(values, key=lambda k: values[k][1])
+    best_pos = min(values, key=lambda k: values[k][0])
+    spread = [max(v[i] for v in values.values()) - min(v[i] for v in values.values()) for i in (0, 1)]
+    findings = [
+        Finding("Table 4", f"the lowest orientation error is with {best_rot} layers, the lowest position error with "
+                f"{best_pos} (paper: 2 layers best in both)", best_rot == 2 and best_pos == 2)
+        if 2 in values else Finding("Table 4", f"lowest errors with {best_rot} (orientation) / {best_pos} (position) "
+                                   "layers; the 2-layer run is missing"),
+        Finding("Table 4", f"the spread over layer counts is {spread[0]:.3f} m / {spread[1]:.2f}° (paper: 0.01 m / "
+                "0.39°, \"competitive across all four variants\")"),
+    ]
+    return lines, findings
+
+
+def ablations_section(results: Results) -> list[str]:
+    lines = ["## Our additions: ablations not in the paper", ""]
+    for section, (title, labels) in ABLATIONS.items():
+        lines += [f"### {title}", ""]
+        found = [(label, results.row(section, label)) for label in labels]
+        found = [(label, r) for label, r in found if r is not None]
+        if not found:
+            lines += missing("ablations")
+            continue
+        rows = []
+        for label, r in found:
+            refined = mean_of_medians(r, refined_method(r))
+            apr = mean_of_medians(r, APR_METHOD)
+            row = [f"`{label}`", f"`{r['experiment']['name']}`", ours(apr), ours(refined),
+                   changes(change_pair(refined, apr)), seconds(r["stages"].get("rpr", {}).get("seconds"))]
+            if section == "pae_input":
+                pae = r["stages"].get("pae")
+                row.insert(2, "; ".join(f"{k.replace('pae_from_', '')}: {ours(tuple(v))}, latent MSE "
+                                        f"{pae['latent_mse'][k]:.4g}" for k, v in pae["test_headline"].items())
+                           if pae else "-")
+            rows.append(row)
+        header = ["variant", "run", "APR", "refined", "change", "RPR training"]
+        if section == "pae_input":
+            header.insert(2, "PAE decoded by the APR heads (test), from the APR estimate / ground truth")
+        lines += table(header, rows) + [""]
+        if section == "encoder":
+            lines += ["Both encoder runs share the image fine-tuning budget (batch, epochs and steps capped by "
+                      "`IMAGE_FINETUNE_BUDGET`), so they differ only in the visual encoder.", ""]
+    return lines
+
+
+def runtime_section(results: Results) -> tuple[list[str], list[Finding]]:
+    lines = ["## Runtime and model size", ""]
+    rt = results.runtime
+    if rt is None:
+        return lines + missing("runtime"), []
+    sizes = rt["sizes"]
+    parts = sizes["rpr.pt"]["parts"]
+    refine_params = parts["pae"] + parts["refiner"] + parts["visual_encoder"]
+    rows = [["APR (MS-Transformer, Lite0)", f"{sizes['apr.pt']['parameters']:,}",
+             mebibytes(sizes["apr.pt"]["weights_bytes"]), mebibytes(sizes["apr.pt"]["file_bytes"])],
+            ["PAE", f"{sizes['pae.pt']['parameters']:,}", mebibytes(sizes["pae.pt"]["weights_bytes"]),
+             mebibytes(sizes["pae.pt"]["file_bytes"])],
+            ["PAE-based RPR (PAE + refiner" + (" + visual encoder" if parts["visual_encoder"] else "") + ")",
+             f"{refine_params:,} (refiner {parts['refiner']:,})", mebibytes(4 * refine_params),
+             mebibytes(sizes["rpr.pt"]["file_bytes"])]]
+    lines += table(["model", "parameters", "float32 weights", "checkpoint file (with optimizer state)"], rows) + [""]
+    t = rt["torch"]
+    timing_rows = [[f"torch, {t['threads']} thread(s)", stage, f"{v['median_ms']:.2f}", f"{v['p90_ms']:.2f}"]
+                   for stage, v in t["stages"].items()]
+    if "onnx" in rt:
+        o = rt["onnx"]
+        timing_rows += [[f"onnxruntime, {o['threads']} thread(s)", stage, f"{v['median_ms']:.2f}", f"{v['p90_ms']:.2f}"]
+                        for stage, v in o["stages"].items()]
+    lines += [f"Batch-1 latency on this machine ({rt['cpus']} CPUs), input {t['input']}:", ""]
+    lines += table(["runtime", "stage", "median ms", "p90 ms"], timing_rows) + [""]
+    if "onnx" in rt:
+        lines += ["ONNX graphs (bundle `" + rt["onnx"]["bundle_id"] + "`): "
+                  + ", ".join(f"{k}.onnx {mebibytes(v)}" for k, v in rt["onnx"]["graph_bytes"].items()) + ".", ""]
+    else:
+        lines += [f"No ONNX figures: {rt['onnx_unavailable']}.", ""]
+    ratio = t["stages"]["refine_step"]["median_ms"] / t["stages"]["apr"]["median_ms"]
+    findings = [Finding("Runtime", f"one refinement iteration takes {ratio:.2f}x the APR's time in torch on this "
+                        f"CPU (paper: about {PAPER['runtime']['iteration_ms']:g} ms per iteration on a GTX 1080, "
+                        "\"comparable to the runtime of an APR\")"),
+                Finding("Runtime", f"the refinement model holds {mebibytes(4 * refine_params)} of float32 weights "
+                        f"(paper: {PAPER['runtime']['model_mb']:g} MB with EfficientNet-B0 and its own "
+                        "fine-tuned MS-Transformer)")]
+    return lines, findings
+
+
+def findings_section(findings: Sequence[Finding]) -> list[str]:
+    lines = ["## Where the trends agree or differ", "",
+             "Computed from the numbers above; \"agrees\" means the change has the paper's direction (a paper "
+             "tie at its 2-decimal precision counts as within 1 %).", ""]
+    verdict = {True: "agrees", False: "differs", None: "for comparison"}
+    lines += [f"- **{f.topic}** ({verdict[f.agrees]}): {f.text}." for f in findings]
+    counted = [f for f in findings if f.agrees is not None]
+    if counted:
+        lines += ["", f"{sum(f.agrees for f in counted)} of {len(counted)} checked trends agree with the paper."]
+    return lines + [""]
+
+
+CAVEATS = [
+    "## Caveats",
+    "",
+    "- The data are the project's rendered benchmark (synthetic indoor scenes, 7Scenes layout), not 7Scenes: "
+    "absolute errors are not comparable with the paper's, only the trends are.",
+    "- The runs use a CPU-sized recipe (smaller input, fewer layers and epochs, capped RPR steps) and an "
+    "EfficientNet-Lite0 backbone where the paper trains EfficientNet-B0 models for 30 epochs on a GPU.",
+    "- The reference's subsets are drawn with replacement; ours without (exactly k % distinct frames per scene).",
+    "- Localization failures count as infinite errors (none are dropped); medians are per scene, then averaged.",
+    "",
+]
+
+
+def write_report(out_dir: str | Path) -> Path:
+    """Write OUT/paper-reproduction.md and its figures from OUT's result files; returns the report."""
+    results = load_results(out_dir)
+    lines = ["# Reproducing \"Relative Pose Regression with Pose Auto-Encoders\"", "",
+             f"Generated by `larpose reproduce` from this project's own training runs in `{RUNS_DIR}/`; paper "
+             f"numbers are 7Scenes figures from {PAPER_SOURCE} unless marked. Regenerate with "
+             "`larpose reproduce --data DIR --out OUT --report-only`.", ""]
+    lines += setup_section(results)
+    findings: list[Finding] = []
+    for section in (table1_section, table2_section, figure_section, table3_section, table4_section):
+        body, found = section(results)
+        lines += body
+        findings += found
+    lines += ablations_section(results)
+    body, found = runtime_section(results)
+    lines += body
+    findings += found
+    lines += findings_section(findings) + CAVEATS
+    return atomic_write_text(Path(out_dir) / REPORT_NAME, "\n".join(lines))
