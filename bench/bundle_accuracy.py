@@ -1,0 +1,155 @@
+"""Accuracy and latency of a model bundle on a dataset split, under onnxruntime, optionally against
+a second bundle of the same models (int8 against float32).
+
+    python -m bench.bundle_accuracy BUNDLE --data DIR [--split test] [--iterations N]
+                                    [--compare OTHER_BUNDLE] [--threads T] [--out FILE.json]
+
+Every frame of the split goes through the service's ``Localizer`` (the image decoded from its
+PNG, the bundle's own preprocessing, the scene classified by the APR, N refinements, N = the
+manifest's default). Errors against the ground truth come from ``larpose.metrics``, per method in
+the naming of ``training.evaluate.score`` ("apr", "refined_1", ...), so the figures line up with
+the run's torch evaluation. ``latency_ms`` is ``Localizer.localize``'s own per-stage timing over
+the frames (one run each, after a warm-up), not a load test: see ``larpose bench`` for that.
+With ``--compare``, the other bundle is measured the same way and the per-frame distance between
+the two bundles' estimates is reported. Prints a summary and writes JSON; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from larpose.bundle import load_manifest
+from larpose.data.index import load_split
+from larpose.data.scene_list import SceneList
+from larpose.fsio import atomic_write_json
+from larpose.metrics import pose_errors, summarize_by_scene
+from service.benchmarking import StageStats
+from service.pipeline import Localizer
+
+
+def _pose(pose) -> list[float]:
+    return [*pose.position_m, *pose.quaternion_wxyz]
+
+
+def localize_split(localizer: Localizer, data_dir: Path, split: str, iterations: int,
+                   warmup: int = 3) -> tuple[dict[str, np.ndarray], dict[str, list[float]]]:
+    """({"apr": (N, 7), "refined_1": ..., "scene": (N,)}, {stage: [ms per frame]}) over the split."""
+    labels = load_split(data_dir, split)
+    localizer.warm_up(warmup, iterations)
+    names = ["apr"] + [f"refined_{k}" for k in range(1, iterations + 1)]
+    poses: dict[str, list[list[float]]] = {name: [] for name in names}
+    scenes, timings = [], {"preprocess": [], "apr": [], "refine_sum": [], "total": []}
+    for path in tqdm(labels.img_path, desc=f"localize {split}", unit="frame", leave=False):
+        with Image.open(data_dir / path) as image:
+            result = localizer.localize(image.convert("RGB"), iterations, trace=True)
+        poses["apr"].append(_pose(result.apr_pose))
+        for k, step in enumerate(result.trace, start=1):
+            poses[f"refined_{k}"].append(_pose(step.pose))
+        scenes.append(result.scene_id)
+        t = result.timings
+        for stage, value in (("preprocess", t.preprocess_ms), ("apr", t.apr_ms), ("refine_sum", sum(t.refine_ms)),
+                             ("total", t.total_ms)):
+            timings[stage].append(value)
+    out = {name: np.asarray(v, dtype=np.float64) for name, v in poses.items()}
+    out["scene"] = np.asarray(scenes, dtype=np.int64)
+    return out, timings
+
+
+def evaluate_bundle(bundle_dir: str | Path, data_dir: str | Path, split: str = "test",
+                    iterations: int | None = None, threads: int = 1) -> dict[str, Any]:
+    """Figures of one bundle on one split (see the module docstring); "estimates" keeps the poses."""
+    bundle_dir, data_dir = Path(bundle_dir), Path(data_dir)
+    manifest = load_manifest(bundle_dir, verify=True)
+    scene_list = SceneList.for_dataset(data_dir)
+    if list(scene_list.names) != manifest.scenes:
+        raise ValueError(f"{data_dir} has scenes {list(scene_list.names)}, the bundle {manifest.scenes}")
+    iterations = manifest.default_iterations if iterations is None else iterations
+    localizer = Localizer(bundle_dir, manifest, threads)
+    estimates, timings = localize_split(localizer, data_dir, split, iterations)
+    labels = load_split(data_dir, split)
+    truth = labels.scene_ids(scene_list)
+    methods = {}
+    for name, pose in estimates.items():
+        if name == "scene":
+            continue
+        pos, rot = pose_errors(pose[:, :3], pose[:, 3:], labels.t, labels.q)
+        methods[name] = summarize_by_scene(labels.scene, pos, rot, scene_order=scene_list.names)
+        methods[name]["scene_accuracy"] = float(np.mean(estimates["scene"] == truth))
+    return {
+        "bundle": {"dir": str(bundle_dir), "bundle_id": manifest.bundle_id, "quantized": manifest.quantized,
+                   "graph_bytes": {n: (bundle_dir / g.file).stat().st_size for n, g in manifest.graphs.items()},
+                   "total_bytes": sum(p.stat().st_size for p in bundle_dir.rglob("*") if p.is_file())},
+        "dataset": str(data_dir), "split": split, "frames": len(labels), "iterations": iterations,
+        "threads": threads, "methods": methods,
+        "latency_ms": {stage: asdict(StageStats.of(v)) for stage, v in timings.items()},
+        "estimates": estimates,
+    }
+
+
+def deviation(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Per method, the median and max distance between two bundles' estimates of the same frames."""
+    out = {}
+    for name in a:
+        if name == "scene" or name not in b:
+            continue
+        pos, rot = pose_errors(b[name][:, :3], b[name][:, 3:], a[name][:, :3], a[name][:, 3:])
+        out[name] = {"median_position_m": float(np.median(pos)), "max_position_m": float(pos.max()),
+                     "median_orientation_deg": float(np.median(rot)), "max_orientation_deg": float(rot.max())}
+    out["same_scene_fraction"] = {"value": float(np.mean(a["scene"] == b["scene"]))}
+    return out
+
+
+def _line(label: str, figures: dict[str, Any]) -> str:
+    cells = []
+    for name, summary in figures["methods"].items():
+        m = summary["mean_of_medians"]
+        cells.append(f"{name} {m['position_m'] * 100:.1f} cm / {m['orientation_deg']:.2f} deg")
+    latency = figures["latency_ms"]["total"]
+    mb = figures["bundle"]["total_bytes"] / 1e6
+    return f"{label}: {'; '.join(cells)}; total p50 {latency['p50_ms']:.1f} ms (p90 {latency['p90_ms']:.1f}); {mb:.1f} MB"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.bundle_accuracy", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("bundle", type=Path, help="model bundle folder")
+    parser.add_argument("--data", type=Path, required=True, help="dataset folder the bundle's models were trained on")
+    parser.add_argument("--split", choices=("test", "train"), default="test")
+    parser.add_argument("--iterations", type=int, default=None, help="refinement steps (default: the manifest's)")
+    parser.add_argument("--compare", type=Path, default=None, help="a second bundle (e.g. int8) measured likewise")
+    parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+    parser.add_argument("--out", type=Path, default=None, help="JSON file to write")
+    args = parser.parse_args(argv)
+
+    runs = {"bundle": evaluate_bundle(args.bundle, args.data, args.split, args.iterations, args.threads)}
+    if args.compare is not None:
+        runs["compare"] = evaluate_bundle(args.compare, args.data, args.split, args.iterations, args.threads)
+    result: dict[str, Any] = {k: {kk: vv for kk, vv in v.items() if kk != "estimates"} for k, v in runs.items()}
+    print(_line(f"{args.bundle}", runs["bundle"]))
+    if "compare" in runs:
+        result["deviation"] = deviation(runs["bundle"]["estimates"], runs["compare"]["estimates"])
+        print(_line(f"{args.compare}", runs["compare"]))
+        final = f"refined_{runs['bundle']['iterations']}" if runs["bundle"]["iterations"] else "apr"
+        d = result["deviation"][final]
+        print(f"{final} deviation between them: median {d['median_position_m'] * 1e3:.2f} mm / "
+              f"{d['median_orientation_deg']:.3f} deg, max {d['max_position_m'] * 1e3:.2f} mm / "
+              f"{d['max_orientation_deg']:.3f} deg")
+    if args.out is not None:
+        atomic_write_json(args.out, result)
+    else:
+        json.dump(result, sys.stdout, indent=1)
+        print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
