@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import sys
 from pathlib import Path
 
 from larpose.errors import MissingExtraError
@@ -33,13 +34,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="default number of refinement iterations recorded in the manifest")
     export.add_argument("--max-iterations", type=_positive, default=10,
                         help="most refinement iterations a request may ask for")
-    export.add_argument("--samples-per-scene", type=int, default=1,
+    export.add_argument("--samples-per-scene", type=_positive, default=1,
                         help="test-split images copied into the bundle per scene")
+    export.add_argument("--data", type=Path, default=None,
+                        help="dataset the run was trained on (when unset: the folder its checkpoints record)")
     export.add_argument("--overwrite", action="store_true", help="replace an existing bundle")
     export.set_defaults(handler=_export)
 
 
 def _export(args: argparse.Namespace) -> int:
+    if args.iterations > args.max_iterations:
+        print(f"larpose export: error: --iterations {args.iterations} exceeds --max-iterations "
+              f"{args.max_iterations}", file=sys.stderr)
+        return 2
     for module in ("torch", "onnx", "onnxscript", "onnxruntime"):
         if importlib.util.find_spec(module) is None:
             raise MissingExtraError("train", module)
@@ -52,6 +59,7 @@ def _export(args: argparse.Namespace) -> int:
         default_iterations=args.iterations,
         max_iterations=args.max_iterations,
         samples_per_scene=args.samples_per_scene,
+        data_dir=args.data,
         overwrite=args.overwrite,
     )
     print(out)

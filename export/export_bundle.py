@@ -243,6 +243,8 @@ def main(
     run = load_run(run_dir)
     recorded = run.checkpoints["apr"]["dataset"]
     data_dir = Path(data_dir if data_dir is not None else recorded["dir"])
+    if not data_dir.is_dir():
+        raise DatasetFormatError(data_dir, "the run's dataset folder is missing (pass --data DIR)")
     if dataset_hash(data_dir) != recorded["hash"]:
         raise DatasetFormatError(data_dir, f"labels differ from those {run.run_dir / STAGE_FILES['apr']} was "
                                            f"trained on (dataset hash {recorded['hash'][:12]})")

@@ -7,9 +7,10 @@ Each wrapper's forward takes and returns plain tensors in the order of the bundl
   w >= 0, latent_x_all, latent_q_all (B, S, d) (``MSTransformer.encode`` and ``pose_all``).
 - ``ImageEncoderGraph`` ("paper" mode): image -> latent_x_all, latent_q_all (B, S, d) of the
   RPR's own fine-tuned MS-Transformer (``PAERPR.visual_encoder.encode``).
-- ``RefineStepGraph``: latent_x, latent_q (B, d), pose (B, 7), scene (B,) int64 -> refined_pose (B, 7)
-  refined (q unit, w >= 0) and rel_pose (B, 7), the raw relative pose from the query camera to
-  the input pose (``PAERPR.refine_step_with_relative``: PAE, encoder, heads and pose update).
+- ``RefineStepGraph``: latent_x, latent_q (B, d), pose (B, 7), scene (B,) int64 ->
+  refined_pose (B, 7) (q unit, w >= 0) and rel_pose (B, 7), the raw relative pose from the query
+  camera to the input pose (``PAERPR.refine_step_with_relative``: PAE, encoder, heads and the
+  pose update). The output is not named "pose": ONNX forbids an output named like an input.
 """
 
 from __future__ import annotations

@@ -46,3 +46,9 @@ def test_a_missing_run_is_one_clear_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert str(tmp_path / "no-run" / "apr.pt") in err
     assert not (tmp_path / "b").exists()
+
+
+def test_rejects_more_default_iterations_than_allowed(tmp_path, capsys):
+    argv = ["export", str(tmp_path / "run"), "--out", str(tmp_path / "b"), "--iterations", "4", "--max-iterations", "3"]
+    assert cli_main(argv) == 2
+    assert "--iterations 4 exceeds --max-iterations 3" in capsys.readouterr().err

@@ -139,6 +139,13 @@ def test_rejects_an_rpr_trained_on_another_apr(pipeline_run, tmp_path):
     assert not (tmp_path / "bundle").exists()
 
 
+def test_a_missing_dataset_folder_is_named(pipeline_run, tmp_path):
+    with pytest.raises(DatasetFormatError) as info:
+        main(pipeline_run, tmp_path / "bundle", data_dir=tmp_path / "moved")
+    assert info.value.path == tmp_path / "moved"
+    assert not (tmp_path / "bundle").exists()
+
+
 def test_paper_mode_exports_its_own_image_encoder(pipeline_paper_bundle, pipeline_bundle):
     import onnxruntime as ort
 
