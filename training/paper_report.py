@@ -478,8 +478,8 @@ def table3_section(results: Results) -> tuple[list[str], list[Finding]]:
     vs_apr = change_pair(near, apr)
     paper_vs_apr = change_pair(p["nearest"], paper_apr)
     findings.append(Finding("Table 3", f"the nearest-pose start vs the APR alone: {changes(vs_apr)} (paper: "
-                            f"{changes(paper_vs_apr)}, still better than the APR)",
-                            _both_directions(vs_apr, paper_vs_apr)))
+                            f"{changes(paper_vs_apr)}, \"still yielding improved localization accuracy\")",
+                            vs_apr[1] < 0 and vs_apr[0] <= 1.0))
     return lines, findings
 
 
@@ -582,7 +582,8 @@ def runtime_section(results: Results) -> tuple[list[str], list[Finding]]:
 def findings_section(findings: Sequence[Finding]) -> list[str]:
     lines = ["## Where the trends agree or differ", "",
              "Computed from the numbers above; \"agrees\" means the change has the paper's direction (a paper "
-             "tie at its 2-decimal precision counts as within 1 %).", ""]
+             "tie at its 2-decimal precision counts as within 1 %), or for a claim in the paper's text, that "
+             "ours meets it.", ""]
     verdict = {True: "agrees", False: "differs", None: "for comparison"}
     lines += [f"- **{f.topic}** ({verdict[f.agrees]}): {f.text}." for f in findings]
     counted = [f for f in findings if f.agrees is not None]
