@@ -122,3 +122,18 @@ def test_hsv_matches_colorsys_and_round_trips(rng):
 def test_rejects_crop_larger_than_resize():
     with pytest.raises(ValueError, match="crop"):
         ImageConfig(resize=64, crop=72)
+
+
+def test_convention_crops_keep_the_frame_label(tiny_dataset):
+    """Augmentation changes pixels only: a batch is images, the label is the full frame's pose."""
+    from training.datasets import FrameImages, load_dataset
+
+    _, train, _ = load_dataset(tiny_dataset)
+    np.testing.assert_array_equal(train.poses, np.concatenate([train.labels.t, train.labels.q], -1).astype(np.float32))
+    rows = np.array([0, 5])
+    for crop in (40, 56):
+        images = FrameImages(tiny_dataset, train.labels, ImageConfig(resize=64, crop=crop), seed=1)
+        batch = images.train_batch(rows, epoch=0)
+        assert isinstance(batch, torch.Tensor) and batch.shape == (2, 3, crop, crop)
+        assert torch.equal(batch, images.train_batch(rows, epoch=0))  # seeded by (seed, epoch, row)
+        assert not torch.equal(batch, images.train_batch(rows, epoch=1))
