@@ -184,8 +184,10 @@ CPU = Profile(
     # oversubscribed cores), hence one thread. 4 epochs of 438 steps ~ 45-65 min, then PAE, RPR and evaluations.
     apr=APRStage(optim=OptimConfig(batch_size=16, epochs=4, lr=2e-4, lr_step_epochs=3), layers=2),
     pae=PAEStage(optim=OptimConfig(batch_size=64, epochs=40, lr=1e-3, lr_step_epochs=30)),
+    # RPR on cached latents: 91 ms per step of 64 with one thread, 6 x 400 steps ~ 3.6 min; CamNet pairs of the
+    # 7000 frames (198k pairs) ~ 1.6 min; its test pass (APR + refinement) ~ 2-4 min.
     rpr=RPRStage(
-        optim=OptimConfig(batch_size=64, epochs=6, lr=1e-4, lr_step_epochs=4, max_steps_per_epoch=600),
+        optim=OptimConfig(batch_size=64, epochs=6, lr=1e-4, lr_step_epochs=4, max_steps_per_epoch=400),
         model=PAERPRConfig(num_layers=2, visual_encoder="shared"),
         pairs="both",
         camnet=CamNetPairsConfig(grid_cols=32, grid_rows=24),
