@@ -32,10 +32,11 @@ def test_service_never_imports_torch(tiny_bundle):
         result = Localizer.from_bundle({str(tiny_bundle)!r}, threads=1).localize(
             np.zeros((64, 64, 3), np.uint8), iterations=1)
         assert result.iterations == 1
-        # training.cli and export.cli are the torch-free command modules `larpose` registers.
-        heavy = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "models", "onnx", "onnxscript")
-                       or (m.split(".")[0] in ("training", "export") and m not in ("training", "training.cli",
-                                                                                     "export", "export.cli")))
+        # The command modules `larpose` registers (and their packages) are torch-free by design.
+        from larpose.cli import COMMAND_MODULES
+        allowed = set(COMMAND_MODULES) | {{m.rsplit(".", 1)[0] for m in COMMAND_MODULES}}
+        heavy = sorted(m for m in sys.modules if m not in allowed and m.split(".")[0] in
+                       ("torch", "models", "onnx", "onnxscript", "training", "export", "bench"))
         assert not heavy, heavy
         """
     )
