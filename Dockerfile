@@ -16,9 +16,15 @@ RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin larpose
 WORKDIR /app
 
 # The README's serve install path: pip install '.[serve]', then larpose serve.
+# Every package is copied because `larpose` registers each step's (torch-free) CLI module; only the
+# serve extra is installed, so the training and export steps answer "install the train extra".
 COPY pyproject.toml README.md ./
 COPY larpose ./larpose
 COPY service ./service
+COPY models ./models
+COPY training ./training
+COPY export ./export
+COPY bench ./bench
 RUN pip install '.[serve]' \
     && python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)"
 
