@@ -29,9 +29,11 @@ TINY_RESOLUTION = (96, 72)
 
 
 def _smoke_profile(visual_encoder: str = "shared"):
+    """The smoke profile on one torch thread: on two shared cores OpenMP's spinning makes its tiny
+    steps far slower with two."""
     from training.profiles import get_profile
 
-    profile = get_profile("smoke")
+    profile = get_profile("smoke", num_threads=1)
     model = dataclasses.replace(profile.rpr.model, visual_encoder=visual_encoder)
     return dataclasses.replace(profile, rpr=dataclasses.replace(profile.rpr, model=model))
 
