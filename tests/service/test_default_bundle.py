@@ -1,0 +1,54 @@
+"""The committed default bundle loads, verifies and localizes its own samples as its manifest says."""
+
+import numpy as np
+from PIL import Image
+
+from larpose.bundle import load_manifest
+from larpose.metrics import pose_errors
+from service.pipeline import Localizer
+from service.settings import DEFAULT_BUNDLE_DIR
+
+
+def _localize_samples(iterations, trace=False):
+    manifest = load_manifest(DEFAULT_BUNDLE_DIR, verify=True)
+    localizer = Localizer.from_bundle(DEFAULT_BUNDLE_DIR, threads=1)
+    results = []
+    for sample in manifest.samples:
+        rgb = np.asarray(Image.open(DEFAULT_BUNDLE_DIR / sample.file).convert("RGB"))
+        results.append((sample, localizer.localize(rgb, iterations=iterations, trace=trace)))
+    return manifest, results
+
+
+def test_default_bundle_has_a_sample_per_scene_and_its_figures():
+    manifest = load_manifest(DEFAULT_BUNDLE_DIR, verify=True)
+    assert sorted(s.scene for s in manifest.samples) == sorted(manifest.scenes)
+    methods = manifest.metrics["methods"]
+    assert {"apr", f"refined_{manifest.default_iterations}"} <= set(methods)
+
+
+def test_default_bundle_localizes_its_samples_consistently_with_its_manifest():
+    manifest_iterations = 3
+    manifest, results = _localize_samples(manifest_iterations)
+    t_gt = np.array([s.t for s, _ in results])
+    q_gt = np.array([s.q for s, _ in results])
+    recognised = [r.scene_name == s.scene for s, r in results]
+    # The manifest's test-split scene accuracy is about 0.9: at most one sample of seven may be missed.
+    assert sum(recognised) >= len(results) - 1, [(s.scene, r.scene_name) for s, r in results]
+    for name, get in (("apr", lambda r: r.apr_pose), (f"refined_{manifest_iterations}", lambda r: r.pose)):
+        t_est = np.array([get(r).position_m for _, r in results])
+        q_est = np.array([get(r).quaternion_wxyz for _, r in results])
+        pos_m, rot_deg = pose_errors(t_est, q_est, t_gt, q_gt)
+        figures = manifest.metrics["methods"][name]["all"]
+        # Seven samples against 3,500 test frames: the sample median lies within a factor of 3 of the
+        # split's median (a preprocessing or scene-order bug puts it at room scale, several metres).
+        assert np.median(pos_m) < 3 * figures["median_position_m"], (name, pos_m)
+        assert np.median(rot_deg) < 3 * figures["median_orientation_deg"], (name, rot_deg)
+
+
+def test_default_bundle_apr_only_equals_the_start_of_refinement():
+    _, apr_only = _localize_samples(0)
+    _, refined = _localize_samples(3, trace=True)
+    for (_, a), (_, r) in zip(apr_only, refined):
+        assert a.pose == a.apr_pose
+        np.testing.assert_allclose(r.apr_pose.position_m, a.apr_pose.position_m, atol=1e-6)
+        assert len(r.trace) == 3 and r.trace[-1].pose == r.pose
