@@ -494,6 +494,8 @@ def table4_section(results: Results) -> tuple[list[str], list[Finding]]:
     rows = [[layers, ours(values[layers]), paper(PAPER["table4"][layers]) if layers in PAPER["table4"] else "-",
              seconds(r["stages"].get("rpr", {}).get("seconds"))] for layers, r in rows_in]
     lines += table(["layers", "pose error (ours)", "paper", "RPR training"], rows) + [""]
+    if len(values) < 2:  # a comparison over layer counts needs at least two of them
+        return lines + missing("table4"), []
     best_rot = min(values, key=lambda k: values[k][1])
     best_pos = min(values, key=lambda k: values[k][0])
     spread = [max(v[i] for v in values.values()) - min(v[i] for v in values.values()) for i in (0, 1)]
