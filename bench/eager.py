@@ -3,10 +3,12 @@
 - ``EagerPipeline.localize``: the service pipeline in eager mode: the very wrappers that
   ``larpose export`` turns into the bundle's graphs (``export.graphs``), run by torch instead of
   onnxruntime, with the same preprocessing and the same encode-once flow as the Localizer.
-- ``EagerPipeline.reference``: ``training.evaluate.localize_batch``, the torch reference pipeline,
-  which re-encodes the image every iteration (the paper's way); timed as a whole.
+- ``EagerPipeline.naive``: the same wrappers in the paper's flow, the image encoded again before
+  every iteration (the APR graph in "shared" mode, the image encoder in "paper" mode), as
+  ``bench.sessions.GraphSessions.naive`` does under onnxruntime.
 
 Both run under ``torch.inference_mode`` with the `threads` intra-op threads each call names.
+(``training.evaluate`` encodes once, like the service, so it is not the naive flow.)
 """
 
 from __future__ import annotations
@@ -24,7 +26,6 @@ from export.graphs import build_graphs
 from larpose.bundle import BundleManifest
 from larpose.errors import CheckpointError
 from larpose.preprocess import preprocess_image
-from training.evaluate import localize_batch
 from training.loop import torch_threads
 from training.train_apr import load_apr
 from training.train_rpr import load_rpr
@@ -81,13 +82,31 @@ class EagerPipeline:
             timings["total"] = (time.perf_counter() - start) * 1e3
         return pose_b7[0].numpy().astype(np.float64), timings
 
-    def reference(self, image: Image.Image, iterations: int, threads: int) -> tuple[np.ndarray, RunTimings]:
-        """(final pose (7,), timings) of training.evaluate.localize_batch: preprocess, model, total."""
-        with torch_threads(threads):
+    def naive(self, image: Image.Image, iterations: int, threads: int) -> tuple[np.ndarray, RunTimings]:
+        """(final pose (7,), timings): preprocess, apr, then per iteration reencode, refine_step and
+        their sum (iteration); total."""
+        encoder = self.graphs.get("image_encoder", self.graphs["apr"])
+        with torch_threads(threads), torch.inference_mode():
             start = time.perf_counter()
             x_b3hw = self._input(image)
             after_pre = time.perf_counter()
-            poses, _ = localize_batch(self.apr, self.rpr, x_b3hw, iterations)
+            scene_logp, pose_all, _, _ = self.graphs["apr"](x_b3hw)
+            after_apr = time.perf_counter()
+            scene_id = int(scene_logp[0].argmax())
+            scene_b = torch.tensor([scene_id], dtype=torch.int64)
+            pose_b7 = pose_all[:, scene_id]
+            reencode_ms, refine_ms = [], []
+            for _ in range(iterations):
+                t0 = time.perf_counter()
+                latent_x_all, latent_q_all = encoder(x_b3hw)[-2:]  # both graphs end with the two latents
+                t1 = time.perf_counter()
+                pose_b7, _ = self.graphs["refine_step"](latent_x_all[:, scene_id], latent_q_all[:, scene_id],
+                                                        pose_b7, scene_b)
+                t2 = time.perf_counter()
+                reencode_ms.append((t1 - t0) * 1e3)
+                refine_ms.append((t2 - t1) * 1e3)
             end = time.perf_counter()
-        return poses[-1][0].numpy().astype(np.float64), {
-            "preprocess": (after_pre - start) * 1e3, "model": (end - after_pre) * 1e3, "total": (end - start) * 1e3}
+        return pose_b7[0].numpy().astype(np.float64), {
+            "preprocess": (after_pre - start) * 1e3, "apr": (after_apr - after_pre) * 1e3, "reencode": reencode_ms,
+            "refine_step": refine_ms, "iteration": [a + b for a, b in zip(reencode_ms, refine_ms)],
+            "total": (end - start) * 1e3}

@@ -4,7 +4,7 @@ Sections, in the order they run (HTTP before anything imports torch, whose threa
 with the server for the cores):
 
 1. In process, onnxruntime, batch 1: the service's ``Localizer`` (image encoded once) and the
-   naive pipeline (``bench.sessions``: re-encoded every iteration, the reference's way) at each
+   naive pipeline (``bench.sessions``: re-encoded every iteration, the paper's way) at each
    iteration count, per stage; their final poses compared.
 
 Settings that are compared are timed interleaved (``bench.timing.time_interleaved``): on cores
@@ -16,7 +16,7 @@ shared with other work, load then falls on each alike and their ratios hold.
 4. int8 against float32: the bundle and its other precision (a given bundle, or the int8 copy
    ``export.quantize.quantize_bundle`` writes of a float32 bundle).
 5. Eager PyTorch against the float32 onnxruntime pipeline (``bench.eager``), when a training run
-   is given; torch at its faster thread count of 1 and the onnxruntime count.
+   is given; each engine at its faster thread count of 1 and the service's.
 
 ``derived`` holds the ratios the targets (``bench.targets``) are judged on; ``bench.report``
 writes bench.json, bench.md and the plots. Nothing is typed in: every number comes from this run.
@@ -44,7 +44,7 @@ from larpose.bundle import BundleManifest, Sample, load_manifest
 from larpose.errors import BundleError
 from larpose.pose import orientation_error_deg, position_error_m
 from larpose.preprocess import preprocess_image
-from service.pipeline import Localizer
+from service.pipeline import Localizer, Pose
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -65,7 +65,8 @@ class BenchConfig:
     """How much to measure. ``BenchConfig.quick()`` is the same benchmark with small counts."""
 
     iterations: tuple[int, ...] = (0, 1, 3, 5)
-    """Refinement iteration counts of the in-process cases (the bundle's default is added)."""
+    """Refinement iteration counts of the in-process cases (0 and the bundle's default are added,
+    counts above the bundle's maximum dropped)."""
     repeats: int = 100
     """Timed rounds of the in-process cases (each round runs every case once, bench.timing), and
     paired HTTP/in-process requests; batch cases use max(3, repeats // 4) rounds."""
@@ -123,7 +124,7 @@ def _max_abs(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64))))
 
 
-def _pose_vector(pose) -> np.ndarray:
+def _pose_vector(pose: Pose) -> np.ndarray:
     return np.array([*pose.position_m, *pose.quaternion_wxyz], dtype=np.float64)
 
 
@@ -263,10 +264,12 @@ def _precision(fp32: Loaded, int8: Loaded, source: str, samples: list[tuple[str,
 
 def _eager(run_dir: Path | None, fp32: Loaded | None, served: Loaded, image: Image.Image, threads: int,
            config: BenchConfig) -> dict[str, Any]:
-    """Eager torch at the default iterations with 1 and `threads` threads (OpenMP's spinning makes
-    several threads far slower than one when other work shares the cores); then, at torch's faster
-    count, APR alone, the default iterations and the reference pipeline, interleaved with the
-    float32 onnxruntime pipelines they are compared with (and the served bundle, when that is int8)."""
+    """Eager torch against the float32 onnxruntime pipeline, each engine at its faster thread count.
+
+    First both engines at the default iterations with 1 and `threads` intra-op threads (OpenMP's
+    spinning makes several torch threads far slower than one while other work shares the cores);
+    then, at each engine's faster count, APR alone, the default iterations and the naive flow of
+    both, interleaved (with the served bundle at the service's threads, when that one is int8)."""
     if run_dir is None:
         return {"status": "skipped", "note": "no --run RUN_DIR given: eager PyTorch needs the run's checkpoints"}
     if importlib.util.find_spec("torch") is None:
@@ -279,17 +282,27 @@ def _eager(run_dir: Path | None, fp32: Loaded | None, served: Loaded, image: Ima
     eager = EagerPipeline(run_dir, fp32.manifest)
     n = fp32.manifest.default_iterations
     counts = dict(repeats=config.eager_repeats, warmup=config.warmup, progress=config.progress)
-    sweep_threads = sorted({1, threads})
-    sweep = time_interleaved([Bench(f"eager_t{t}", n, lambda t=t: eager.localize(image, n, t)[1])
-                              for t in sweep_threads], desc="eager threads", **counts)
-    best = sweep_threads[int(np.argmin([c.p50("total") for c in sweep]))]
+    thread_counts = sorted({1, threads})
+    ort = {t: fp32 if t == threads else Loaded.of(fp32.bundle_dir, fp32.manifest, t) for t in thread_counts}
+    sweep = time_interleaved(
+        [Bench("eager", n, lambda t=t: eager.localize(image, n, t)[1]) for t in thread_counts]
+        + [Bench("onnxruntime", n, lambda t=t: localizer_timings(ort[t].localizer, image, n)) for t in thread_counts],
+        desc="threads: eager vs onnxruntime", **counts)
+    sweep_rows = [asdict(c) | {"threads": t} for c, t in zip(sweep, thread_counts * 2)]
+
+    def fastest(engine: str) -> int:
+        rows = [r for r in sweep_rows if r["pipeline"] == engine]
+        return min(rows, key=lambda r: r["stages"]["total"]["p50_ms"])["threads"]
+
+    t_torch, t_ort = fastest("eager"), fastest("onnxruntime")
+    best = ort[t_ort]
     benches = [
-        Bench("eager", 0, lambda: eager.localize(image, 0, best)[1]),
-        Bench("eager", n, lambda: eager.localize(image, n, best)[1]),
-        Bench("eager_reference", n, lambda: eager.reference(image, n, best)[1]),
-        Bench("encode_once", 0, lambda: localizer_timings(fp32.localizer, image, 0)),
-        Bench("encode_once", n, lambda: localizer_timings(fp32.localizer, image, n)),
-        Bench("naive", n, lambda: fp32.sessions.naive(image, n)[1]),
+        Bench("eager", 0, lambda: eager.localize(image, 0, t_torch)[1]),
+        Bench("eager", n, lambda: eager.localize(image, n, t_torch)[1]),
+        Bench("eager_naive", n, lambda: eager.naive(image, n, t_torch)[1]),
+        Bench("encode_once", 0, lambda: localizer_timings(best.localizer, image, 0)),
+        Bench("encode_once", n, lambda: localizer_timings(best.localizer, image, n)),
+        Bench("naive", n, lambda: best.sessions.naive(image, n)[1]),
     ]
     if served is not fp32:
         benches.append(Bench("served", n, lambda: localizer_timings(served.localizer, image, n)))
@@ -298,13 +311,12 @@ def _eager(run_dir: Path | None, fp32: Loaded | None, served: Loaded, image: Ima
     ort_pose = _pose_vector(fp32.localizer.localize(image, n).pose)
     return {
         "status": "measured", "run_dir": str(run_dir), "onnxruntime_bundle": fp32.manifest.bundle_id,
-        "iterations": n, "threads": best,
-        "thread_sweep": [asdict(c) | {"threads": t} for c, t in zip(sweep, sweep_threads)],
-        "cases": [by_name[("eager", 0)], by_name[("eager", n)]], "reference": by_name[("eager_reference", n)],
+        "iterations": n, "threads": t_torch, "onnxruntime_threads": t_ort, "thread_sweep": sweep_rows,
+        "cases": [by_name[("eager", 0)], by_name[("eager", n)]], "naive": by_name[("eager_naive", n)],
         "ort_cases": [by_name[("encode_once", 0)], by_name[("encode_once", n)]], "ort_naive": by_name[("naive", n)],
         "served": by_name.get(("served", n)),
-        "parity_max_abs": {"encode_once": _max_abs(eager.localize(image, n, best)[0], ort_pose),
-                           "reference": _max_abs(eager.reference(image, n, best)[0], ort_pose)},
+        "parity_max_abs": {"encode_once": _max_abs(eager.localize(image, n, t_torch)[0], ort_pose),
+                           "naive": _max_abs(eager.naive(image, n, t_torch)[0], ort_pose)},
     }
 
 
@@ -343,10 +355,13 @@ def derive(results: dict[str, Any]) -> dict[str, Any]:
         d["eager_vs_ort_stage"] = {stage: torch_case["stages"][stage]["p50_ms"] / ort_case["stages"][stage]["p50_ms"]
                                    for stage in ("preprocess", "apr", "image_encode", "refine_step")
                                    if stage in torch_case["stages"] and stage in ort_case["stages"]}
-        d["reference_vs_ort_naive_total"] = (eager["reference"]["stages"]["total"]["p50_ms"]
-                                             / eager["ort_naive"]["stages"]["total"]["p50_ms"])
-        d["reference_vs_ort_encode_once_total"] = (eager["reference"]["stages"]["total"]["p50_ms"]
-                                                   / ort_case["stages"]["total"]["p50_ms"])
+        d["eager_naive_vs_ort_naive_total"] = (eager["naive"]["stages"]["total"]["p50_ms"]
+                                               / eager["ort_naive"]["stages"]["total"]["p50_ms"])
+        d["eager_naive_vs_ort_encode_once_total"] = (eager["naive"]["stages"]["total"]["p50_ms"]
+                                                     / ort_case["stages"]["total"]["p50_ms"])
+        sweep = {(r["pipeline"], r["threads"]): r["stages"]["total"]["p50_ms"] for r in eager["thread_sweep"]}
+        d["eager_vs_ort_same_threads"] = {str(t): sweep[("eager", t)] / sweep[("onnxruntime", t)]
+                                          for e, t in sweep if e == "eager"}
         if eager["served"] is not None:
             d["eager_vs_served_total"] = (torch_case["stages"]["total"]["p50_ms"]
                                           / eager["served"]["stages"]["total"]["p50_ms"])
@@ -376,7 +391,8 @@ def main(config: BenchConfig, bundle_dir: str | Path, out_dir: str | Path, run_d
     machine = describe_machine()
     manifest = load_manifest(bundle_dir, verify=True)
     threads = config.threads or Settings.model_construct(threads=None, workers=1).intra_op_threads()
-    iterations = sorted(set(config.iterations) | {0, manifest.default_iterations})
+    iterations = sorted(k for k in set(config.iterations) | {0, manifest.default_iterations}
+                        if k <= manifest.max_iterations)
     samples = _sample_images(bundle_dir, manifest)
     image_file, image = samples[0]
 

@@ -46,7 +46,7 @@ def _machine(results: Results) -> list[str]:
         ["OS / Python", f"{m['platform']} / {m['python']}"],
         ["Versions", ", ".join(f"{k} {val}" for k, val in v.items() if val)],
         ["Threads", f"onnxruntime intra-op {c['threads']} per session, inter-op 1, sequential, spinning off "
-                    "(the service's options); eager torch at 1 and at that count (see its section)"],
+                    "(the service's options); both engines also at 1 thread against eager torch"],
         ["Load average", f"{_f(start['1m'])} at the start, {_f(end.get('1m'))} at the end (1 min): other work "
                          "sharing these cores shows up in the percentiles"],
         ["Counts", f"{c['repeats']} timed runs per case after {c['warmup']} warm-up runs; HTTP levels of "
@@ -220,6 +220,11 @@ def _eager(results: Results) -> list[str]:
     lines = ["## Eager PyTorch against onnxruntime", ""]
     if e["status"] != "measured":
         return [*lines, f"Skipped: {e['note']}.", ""]
+    n = e["iterations"]
+    sweep = {(r["pipeline"], r["threads"]): r for r in e["thread_sweep"]}
+    sweep_rows = [[str(t), _f(_p(sweep[("eager", t)], "total")), _f(_p(sweep[("onnxruntime", t)], "total")),
+                   _f(_p(sweep[("eager", t)], "total") / _p(sweep[("onnxruntime", t)], "total"))]
+                  for t in sorted({t for _, t in sweep})]
     once = {c["iterations"]: c for c in e["ort_cases"]}
     rows = []
     for case in e["cases"]:
@@ -228,25 +233,26 @@ def _eager(results: Results) -> list[str]:
             if stage in case["stages"] and stage in ort_case["stages"]:
                 rows.append(["encode once", str(case["iterations"]), stage, _f(_p(case, stage)),
                              _f(_p(ort_case, stage)), _f(_p(case, stage) / _p(ort_case, stage))])
-    ref, n = e["reference"], e["iterations"]
-    rows.append(["reference (re-encode)", str(n), "total", _f(_p(ref, "total")), _f(_p(e["ort_naive"], "total")),
-                 _f(_p(ref, "total") / _p(e["ort_naive"], "total"))])
+    for stage in ("reencode_sum", "total"):
+        rows.append(["naive (re-encode)", str(n), stage, _f(_p(e["naive"], stage)), _f(_p(e["ort_naive"], stage)),
+                     _f(_p(e["naive"], stage) / _p(e["ort_naive"], stage))])
     if e["served"] is not None:
         torch_n = next(c for c in e["cases"] if c["iterations"] == n)
         rows.append(["encode once, served int8 bundle", str(n), "total", _f(_p(torch_n, "total")),
                      _f(_p(e["served"], "total")), _f(results["derived"]["eager_vs_served_total"])])
     parity = e["parity_max_abs"]
-    sweep = ", ".join(f"{c['threads']} thread(s) {_f(_p(c, 'total'))} ms" for c in e["thread_sweep"])
-    return [*lines, f"Checkpoints of `{e['run_dir']}`, run by torch in eager mode (the wrappers that were exported, "
-                    "and training.evaluate's reference loop), against the float32 bundle "
-                    f"`{e['onnxruntime_bundle']}` under onnxruntime; same preprocessing. torch p50 end to end with "
-                    f"{e['iterations']} iterations by intra-op threads: {sweep}; the table uses {e['threads']} "
-                    f"(the faster), onnxruntime {results['config']['threads']}. {e['thread_sweep'][0]['repeats']} "
-                    "rounds; the onnxruntime runs below alternate with the torch runs.", "",
+    return [*lines, f"Checkpoints of `{e['run_dir']}`, run by torch in eager mode (the wrappers that were exported, in "
+                    f"the service's encode-once flow and in the naive flow), against the float32 bundle "
+                    f"`{e['onnxruntime_bundle']}` under onnxruntime; same preprocessing, "
+                    f"{e['thread_sweep'][0]['repeats']} interleaved rounds per table. p50 end to end with {n} "
+                    "iterations by intra-op threads:", "",
+            *_table(["threads", "eager torch ms", "onnxruntime ms", "torch ÷ onnxruntime"], sweep_rows),
+            f"Each engine at its faster count below: torch {e['threads']}, onnxruntime {e['onnxruntime_threads']} "
+            "thread(s) (the served int8 row: the service's own count).", "",
             *_table(["pipeline", "iterations", "stage", "eager torch p50 ms", "onnxruntime p50 ms",
                      "torch ÷ onnxruntime"], rows),
             f"Same models: max |Δ pose| torch against onnxruntime after {n} iterations {parity['encode_once']:.2e} "
-            f"(encode once), {parity['reference']:.2e} (reference)"
+            f"(encode once), {parity['naive']:.2e} (naive)"
             + ("" if max(parity.values()) < 1e-3 else " — large: the run is probably not the one this bundle was "
                "exported from") + ".", ""]
 

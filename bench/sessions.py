@@ -1,7 +1,7 @@
 """The bundle's graphs driven directly, for what ``service.pipeline.Localizer`` does not do.
 
-- ``GraphSessions.naive``: the reference's pipeline (training.evaluate.localize_batch) under
-  onnxruntime: every refinement iteration encodes the image again (``apr.onnx`` in "shared" mode,
+- ``GraphSessions.naive``: the paper's flow (the reference code's test loop) under onnxruntime:
+  every refinement iteration encodes the image again (``apr.onnx`` in "shared" mode,
   ``image_encoder.onnx`` in "paper" mode) before its ``refine_step``, where the Localizer encodes once.
 - ``GraphSessions.batched``: a batch of preprocessed images through the graphs' dynamic batch
   dimension (scene = each image's argmax), refined `iterations` times.

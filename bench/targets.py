@@ -116,14 +116,26 @@ def _explain_eager(results: Results) -> str:
     n = eager["iterations"]
     stages = ", ".join(f"{stage} {ratio:.2f}x" for stage, ratio in d["eager_vs_ort_stage"].items())
     torch_total = next(c for c in eager["cases"] if c["iterations"] == n)["stages"]["total"]["p50_ms"]
-    sweep = ", ".join(f"{c['threads']} thread(s) {c['stages']['total']['p50_ms']:.2f} ms"
-                      for c in eager["thread_sweep"])
-    return (f"p50 end to end with {n} iterations, same encode-once pipeline: eager PyTorch at its faster thread "
-            f"count ({sweep}) {torch_total:.2f} ms, onnxruntime ({results['config']['threads']} threads) "
-            f"{next(c for c in eager['ort_cases'] if c['iterations'] == n)['stages']['total']['p50_ms']:.2f} ms "
-            f"(timed interleaved with the torch runs). "
-            f"Per stage (eager / onnxruntime): {stages}. The torch reference way (re-encoding every iteration, "
-            f"training.evaluate) is {d['reference_vs_ort_encode_once_total']:.2f}x the service pipeline.")
+    ort_total = next(c for c in eager["ort_cases"] if c["iterations"] == n)["stages"]["total"]["p50_ms"]
+    sweep = "; ".join(f"{r['pipeline'].replace('eager', 'torch')} {r['threads']} thread(s) "
+                      f"{r['stages']['total']['p50_ms']:.2f} ms" for r in eager["thread_sweep"])
+    same = ", ".join(f"{t} thread(s) {ratio:.2f}x" for t, ratio in d["eager_vs_ort_same_threads"].items())
+    text = (f"p50 end to end with {n} iterations, same encode-once pipeline, float32, each engine at its faster "
+            f"thread count ({sweep}): eager PyTorch ({eager['threads']} thread(s)) {torch_total:.2f} ms, onnxruntime "
+            f"({eager['onnxruntime_threads']} thread(s)) {ort_total:.2f} ms, timed interleaved. At equal thread "
+            f"counts: {same}. Per stage (eager / onnxruntime): {stages}. In the naive flow (the image encoded "
+            f"again every iteration) eager PyTorch is {d['eager_naive_vs_ort_naive_total']:.2f}x onnxruntime's "
+            f"naive flow and {d['eager_naive_vs_ort_encode_once_total']:.2f}x the service pipeline")
+    if "eager_vs_served_total" in d:
+        text += f"; the served int8 bundle is {d['eager_vs_served_total']:.2f}x faster than eager float32 torch"
+    torch_case = next(c for c in eager["cases"] if c["iterations"] == n)
+    if "apr" in d["eager_vs_ort_stage"] and "refine_step" in d["eager_vs_ort_stage"]:
+        share = torch_case["stages"]["apr"]["p50_ms"] / torch_case["stages"]["total"]["p50_ms"]
+        text += (f". The APR stage, {share:.0%} of the eager total, gains only {d['eager_vs_ort_stage']['apr']:.2f}x: "
+                 "its time goes into convolutions and matrix products that both engines run with optimised CPU "
+                 "kernels; what onnxruntime removes (Python dispatch per op, unfused small ops) weighs more in "
+                 f"the small refine_step graph ({d['eager_vs_ort_stage']['refine_step']:.2f}x)")
+    return text + "."
 
 
 def _http_overhead(results: Results) -> float | None:
@@ -132,16 +144,18 @@ def _http_overhead(results: Results) -> float | None:
 
 def _explain_http(results: Results) -> str:
     paired, h = results["http"]["paired"], results["http"]
+    p50 = {key: paired[key]["p50_ms"] for key in ("http", "in_process", "server_total", "decode", "outside_pipeline",
+                                                  "healthz")}
     return (f"{paired['repeats']} pairs, alternating one request (concurrency 1) and one in-process run: client p50 "
-            f"{paired['http']['p50_ms']:.2f} ms against the in-process pipeline's "
-            f"{paired['in_process']['p50_ms']:.2f} ms "
-            f"({h['iterations']} iterations). Of each answer, the server's own timing is "
-            f"{paired['server_total']['p50_ms']:.2f} ms p50 (decoding the {h['image']['bytes'] / 1e3:.0f} kB "
-            f"{h['image']['media_type']} upload {paired['decode']['p50_ms']:.2f} ms of it) and "
-            f"{paired['outside_pipeline']['p50_ms']:.2f} ms p50 lies outside the pipeline: loopback TCP, uvicorn and "
-            f"FastAPI routing, reading the body, the worker-thread hand-off and the JSON answer, with the client "
-            f"on the same cores. A bare GET /healthz round trip (no body, no worker thread) takes "
-            f"{paired['healthz']['p50_ms']:.2f} ms p50 here: the floor of this HTTP stack and client on this machine.")
+            f"{p50['http']:.2f} ms against the in-process pipeline's {p50['in_process']:.2f} ms "
+            f"({h['iterations']} iterations). In p50s the difference is about: decoding the "
+            f"{h['image']['bytes'] / 1e3:.0f} kB {h['image']['media_type']} upload, {p50['decode']:.2f} ms (the "
+            f"in-process run starts from a decoded image); the server's pipeline against the benchmark process's, "
+            f"{p50['server_total'] - p50['decode'] - p50['in_process']:+.2f} ms; and {p50['outside_pipeline']:.2f} ms "
+            f"outside the pipeline: loopback TCP, uvicorn and FastAPI routing, reading the body, the worker-thread "
+            f"hand-off and the JSON answer, with the client on the same cores. A bare GET /healthz round trip (no "
+            f"body, no worker thread) takes {p50['healthz']:.2f} ms p50 here: the floor of this HTTP stack and "
+            f"client on this machine.")
 
 
 def _rss_mb(results: Results) -> float | None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 from tqdm import tqdm
 
 from service.benchmarking import StageStats
@@ -78,18 +79,20 @@ class Bench:
 
 
 def time_interleaved(benches: list[Bench], *, repeats: int, warmup: int, desc: str = "bench",
-                     progress: bool = True) -> list[Case]:
-    """Time several settings in rounds: each round runs every bench once, in an order rotated by one
-    each round. Load from other processes then falls on every setting alike, so ratios between them
-    hold even on shared cores. `warmup` untimed rounds first. One Case per bench, in order."""
+                     progress: bool = True, seed: int = 0) -> list[Case]:
+    """Time several settings in rounds: each round runs every bench once, in an order drawn afresh
+    (seeded) each round. Load from other processes then falls on every setting alike, and no
+    setting always follows the same one (a run right after a long one can pay for the CPU time
+    other processes were denied meanwhile), so ratios between settings hold even on shared cores.
+    `warmup` untimed rounds first. One Case per bench, in the order given."""
     if repeats < 1 or warmup < 0 or not benches:
         raise ValueError(f"need benches, repeats >= 1 and warmup >= 0, got {len(benches)}, {repeats}, {warmup}")
     for _ in range(warmup):
         for bench in benches:
             bench.run_once()
+    order_rng = np.random.default_rng(seed)
     runs: list[list[RunTimings]] = [[] for _ in benches]
-    for r in tqdm(range(repeats), desc=desc, unit="round", leave=False, disable=not progress):
-        for k in range(len(benches)):
-            i = (k + r) % len(benches)
+    for _ in tqdm(range(repeats), desc=desc, unit="round", leave=False, disable=not progress):
+        for i in order_rng.permutation(len(benches)):
             runs[i].append(benches[i].run_once())
     return [summarize(b.pipeline, b.iterations, b.batch, warmup, r) for b, r in zip(benches, runs)]

@@ -109,14 +109,17 @@ def test_precision_and_eager_sections(report, pipeline_bundle, pipeline_run):
     assert int8["sample_median_error"]["int8"]["count"] == len(int8["deviation_from_fp32"])
     eager = results["eager"]
     assert eager["status"] == "measured" and eager["run_dir"] == str(pipeline_run)
-    assert [c["threads"] for c in eager["thread_sweep"]] == sorted({1, results["config"]["threads"]})
     assert eager["onnxruntime_bundle"] == int8["fp32_bundle"]["bundle_id"]  # torch faces float32
     _case_ok(eager["served"])  # and the served int8 bundle is timed beside it
-    for case in eager["cases"] + eager["ort_cases"] + [eager["reference"], eager["ort_naive"]]:
+    threads = sorted({1, results["config"]["threads"]})
+    assert [(r["pipeline"], r["threads"]) for r in eager["thread_sweep"]] == \
+        [("eager", t) for t in threads] + [("onnxruntime", t) for t in threads]
+    assert eager["threads"] in threads and eager["onnxruntime_threads"] in threads
+    for case in eager["cases"] + eager["ort_cases"] + eager["thread_sweep"] + [eager["naive"], eager["ort_naive"]]:
         _case_ok(case)
-    # the eager wrappers and training.evaluate's loop reproduce the exported graphs
+    # the eager wrappers reproduce the exported graphs, in both flows
     assert eager["parity_max_abs"]["encode_once"] < 1e-3
-    assert eager["parity_max_abs"]["reference"] < 1e-3
+    assert eager["parity_max_abs"]["naive"] < 1e-3
 
 
 def test_targets_and_files(report):

@@ -86,6 +86,7 @@ def test_explanations_quote_the_measured_figures():
     assert "75%" in targets["iteration_vs_apr"]["explanation"]
     http = targets["http_overhead"]["explanation"]
     assert "client p50 7.00 ms" in http and "4.50 ms" in http and "1.10 ms p50" in http
+    assert "upload, 0.30 ms" in http and "+0.00 ms" in http and "2.20 ms outside the pipeline" in http
     assert "250 MB once ready" in targets["service_rss"]["explanation"]
 
 
@@ -93,17 +94,22 @@ def test_eager_ratio_uses_the_interleaved_onnxruntime_runs():
     n = 3
     torch_case = _case("eager", n, {"preprocess": 1.0, "apr": 25.0, "refine_step": [1.5] * n, "total": 30.5})
     ort_case = _case("encode_once", n, {"preprocess": 1.0, "apr": 12.0, "refine_step": [1.0] * n, "total": 16.0})
-    eager = {"status": "measured", "iterations": n, "threads": 1,
-             "thread_sweep": [torch_case | {"threads": 1}, torch_case | {"threads": 2}],
+    slow_torch = _case("eager", n, {"total": 200.0})
+    eager = {"status": "measured", "iterations": n, "threads": 1, "onnxruntime_threads": 2,
+             "thread_sweep": [torch_case | {"threads": 1}, slow_torch | {"threads": 2},
+                              _case("onnxruntime", n, {"total": 20.0}) | {"threads": 1},
+                              _case("onnxruntime", n, {"total": 16.0}) | {"threads": 2}],
              "cases": [torch_case], "ort_cases": [ort_case],
-             "reference": _case("eager_reference", n, {"total": 100.0}),
+             "naive": _case("eager_naive", n, {"total": 100.0}),
              "ort_naive": _case("naive", n, {"total": 50.0}), "served": _case("served", n, {"total": 8.0})}
     results = _results(eager)
     d = results["derived"]
     assert d["eager_vs_ort_total"] == pytest.approx(30.5 / 16.0)
     assert d["eager_vs_ort_stage"] == pytest.approx({"preprocess": 1.0, "apr": 25.0 / 12.0, "refine_step": 1.5})
-    assert d["reference_vs_ort_naive_total"] == pytest.approx(2.0)
-    assert d["reference_vs_ort_encode_once_total"] == pytest.approx(100.0 / 16.0)
+    assert d["eager_naive_vs_ort_naive_total"] == pytest.approx(2.0)
+    assert d["eager_naive_vs_ort_encode_once_total"] == pytest.approx(100.0 / 16.0)
+    assert d["eager_vs_ort_same_threads"] == pytest.approx({"1": 30.5 / 20.0, "2": 200.0 / 16.0})
     assert d["eager_vs_served_total"] == pytest.approx(30.5 / 8.0)
     target = _by_id(results)["ort_vs_eager"]
     assert target["met"] is False and "30.50 ms" in target["explanation"]
+    assert "1 thread(s) 1.52x, 2 thread(s) 12.50x" in target["explanation"]

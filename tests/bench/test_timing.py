@@ -42,7 +42,7 @@ def test_rejects_runs_without_total():
         summarize("x", 0, 1, 0, [])
 
 
-def test_interleaved_rounds_rotate_the_order():
+def _recording(names):
     calls = []
 
     def bench(name):
@@ -51,10 +51,22 @@ def test_interleaved_rounds_rotate_the_order():
             return {"total": 1.0}
         return Bench(name, 0, run)
 
-    cases = time_interleaved([bench("a"), bench("b"), bench("c")], repeats=3, warmup=1, progress=False)
-    assert calls == ["a", "b", "c",  # warm-up round
-                     "a", "b", "c", "b", "c", "a", "c", "a", "b"]
-    assert [(c.pipeline, c.repeats, c.warmup) for c in cases] == [("a", 3, 1), ("b", 3, 1), ("c", 3, 1)]
+    return calls, [bench(name) for name in names]
+
+
+def test_interleaved_rounds_run_every_bench_once_in_shuffled_orders():
+    names = ["a", "b", "c", "d"]
+    calls, benches = _recording(names)
+    cases = time_interleaved(benches, repeats=12, warmup=1, progress=False, seed=3)
+    assert calls[:4] == names  # the warm-up round, in order
+    rounds = [calls[4 + 4 * r: 8 + 4 * r] for r in range(12)]
+    assert all(sorted(r) == names for r in rounds)
+    assert len({tuple(r) for r in rounds}) > 1  # the order changes between rounds
+    assert {r[0] for r in rounds} != {"a"}  # and no bench always goes first
+    assert [(c.pipeline, c.repeats, c.warmup) for c in cases] == [(n, 12, 1) for n in names]
+    again, benches = _recording(names)
+    time_interleaved(benches, repeats=12, warmup=1, progress=False, seed=3)
+    assert again == calls  # seeded: the same orders every time
 
 
 def test_rejects_bad_counts():
