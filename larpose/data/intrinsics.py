@@ -7,13 +7,13 @@ camera-frame point (X, Y, Z) projects to u = fx * X / Z + cx, v = fy * Y / Z + c
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
+from larpose.data.json_file import read_json
 from larpose.errors import DatasetFormatError
 from larpose.fsio import atomic_write_json
 
@@ -73,14 +73,7 @@ class Intrinsics:
     @classmethod
     def read(cls, path: str | Path) -> Intrinsics:
         path = Path(path)
-        if not path.is_file():
-            raise DatasetFormatError(path, "intrinsics file is missing")
-        try:
-            obj = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise DatasetFormatError(path, f"invalid JSON: {exc.msg}", line=exc.lineno) from None
-        except UnicodeDecodeError:
-            raise DatasetFormatError(path, "not UTF-8 text") from None
+        obj = read_json(path, "intrinsics")
         names = [f.name for f in fields(cls)]
         if not isinstance(obj, dict):
             raise DatasetFormatError(path, f"expected a JSON object with keys {names}")

@@ -9,10 +9,10 @@ ids alphabetically per CSV, so a single-scene test file gets id 0 whatever the s
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from larpose.data.json_file import read_json
 from larpose.errors import DatasetFormatError
 from larpose.fsio import atomic_write_json
 
@@ -51,14 +51,7 @@ class SceneList:
     @classmethod
     def read(cls, path: str | Path) -> SceneList:
         path = Path(path)
-        if not path.is_file():
-            raise DatasetFormatError(path, "scene list file is missing")
-        try:
-            obj = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise DatasetFormatError(path, f"invalid JSON: {exc.msg}", line=exc.lineno) from None
-        except UnicodeDecodeError:
-            raise DatasetFormatError(path, "not UTF-8 text") from None
+        obj = read_json(path, "scene list")
         if not isinstance(obj, dict) or set(obj) != {"scenes"}:
             raise DatasetFormatError(path, 'expected an object {"scenes": [names...]} and no other keys')
         names = obj["scenes"]
