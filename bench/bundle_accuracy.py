@@ -2,7 +2,7 @@
 a second bundle of the same models (int8 against float32).
 
     python -m bench.bundle_accuracy BUNDLE --data DIR [--split test] [--iterations N]
-                                    [--compare OTHER_BUNDLE] [--threads T] [--out FILE.json]
+                                    [--compare OTHER_BUNDLE] [--threads T] [--out FILE.json] [--record]
 
 Every frame of the split goes through the service's ``Localizer`` (the image decoded from its
 PNG, the bundle's own preprocessing, the scene classified by the APR, N refinements, N = the
@@ -12,6 +12,8 @@ the run's torch evaluation. ``latency_ms`` is ``Localizer.localize``'s own per-s
 the frames (one run each, after a warm-up), not a load test: see ``larpose bench`` for that.
 With ``--compare``, the other bundle is measured the same way and the per-frame distance between
 the two bundles' estimates is reported. Prints a summary and writes JSON; asserts nothing.
+With ``--record``, each measured bundle's own figures replace the ``metrics`` of its manifest
+(``record_metrics``), so an int8 bundle reports what int8 measured, not its float32 parent's.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from larpose.bundle import load_manifest
+from larpose.bundle import load_manifest, write_manifest
 from larpose.data.index import load_split
 from larpose.data.scene_list import SceneList
 from larpose.fsio import atomic_write_json
@@ -95,6 +97,27 @@ def evaluate_bundle(bundle_dir: str | Path, data_dir: str | Path, split: str = "
     }
 
 
+def record_metrics(bundle_dir: str | Path, figures: dict[str, Any]) -> Path:
+    """Write `figures` (``evaluate_bundle`` of this bundle) into its manifest's ``metrics``,
+    atomically; the graphs, checksums and bundle_id stay as they are. Returns the manifest path."""
+    bundle_dir = Path(bundle_dir)
+    manifest = load_manifest(bundle_dir, verify=True)
+    if figures["bundle"]["bundle_id"] != manifest.bundle_id:
+        raise ValueError(f"figures of bundle {figures['bundle']['bundle_id']} cannot be recorded in "
+                         f"{bundle_dir} ({manifest.bundle_id})")
+    precision = "int8" if manifest.quantized else "float32"
+    metrics = {
+        "source": f"bench.bundle_accuracy: this bundle under onnxruntime ({precision}, "
+                  f"{figures['threads']} thread(s)) on the {figures['split']} split",
+        "split": figures["split"],
+        "dataset": figures["dataset"],
+        "frames": figures["frames"],
+        "iterations": figures["iterations"],
+        "methods": figures["methods"],
+    }
+    return write_manifest(bundle_dir, manifest.model_copy(update={"metrics": metrics}))
+
+
 def deviation(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
     """Per method, the median and max distance between two bundles' estimates of the same frames."""
     out = {}
@@ -128,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--compare", type=Path, default=None, help="a second bundle (e.g. int8) measured likewise")
     parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
     parser.add_argument("--out", type=Path, default=None, help="JSON file to write")
+    parser.add_argument("--record", action="store_true",
+                        help="write each bundle's own figures into its manifest's metrics")
     args = parser.parse_args(argv)
 
     runs = {"bundle": evaluate_bundle(args.bundle, args.data, args.split, args.iterations, args.threads)}
@@ -143,6 +168,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{final} deviation between them: median {d['median_position_m'] * 1e3:.2f} mm / "
               f"{d['median_orientation_deg']:.3f} deg, max {d['max_position_m'] * 1e3:.2f} mm / "
               f"{d['max_orientation_deg']:.3f} deg")
+    if args.record:
+        for name, figures in runs.items():
+            print(f"recorded in {record_metrics(figures['bundle']['dir'], figures)}")
     if args.out is not None:
         atomic_write_json(args.out, result)
     else:

@@ -189,7 +189,10 @@ CPU = Profile(
     rpr=RPRStage(
         optim=OptimConfig(batch_size=64, epochs=6, lr=1e-4, lr_step_epochs=4, max_steps_per_epoch=400),
         model=PAERPRConfig(num_layers=2, visual_encoder="shared"),
-        pairs="both",
+        # Perturbed pairs alone refine best at this scale (reports/paper-reproduction.md, "Training pairs"); four
+        # per training image make 28k pairs an epoch, so the 400-step cap applies as with CamNet pairs.
+        pairs="perturbed",
+        perturbed_per_image=4,
         camnet=CamNetPairsConfig(grid_cols=32, grid_rows=24),
         finetune_pae=False,
     ),

@@ -322,6 +322,19 @@ def command_line(data_dir: Path, out_dir: Path, profile: str, only: Sequence[str
     return shlex.join(parts)
 
 
+def record_invocation(path: Path, invocation: dict[str, Any]) -> Path:
+    """Add `invocation` to the history in `path`, or update the entry with its command and start time.
+    The file is read afresh each time: several ``larpose reproduce`` may share one runs folder."""
+    history = paper_report.read_json(path) if path.is_file() else []
+    key = (invocation["command"], invocation["started_utc"])
+    keys = [(entry.get("command"), entry.get("started_utc")) for entry in history]
+    if key in keys:
+        history[keys.index(key)] = invocation
+    else:
+        history.append(invocation)
+    return atomic_write_json(path, history)
+
+
 def main(data_dir: str | Path, out_dir: str | Path, *, profile: str = "cpu", only: Sequence[str] | None = None,
          seeds: int = 1, iterations: int = 3, overwrite: bool = False, bundle: str | Path | None = None) -> Path:
     """Run (or keep) the selected experiments, measure the runtime, write the report; returns
@@ -340,8 +353,7 @@ def main(data_dir: str | Path, out_dir: str | Path, *, profile: str = "cpu", onl
                   "started_utc": _utc_now()}
     start = time.perf_counter()
     history_path = runs_dir / INVOCATIONS_NAME
-    history = paper_report.read_json(history_path) if history_path.is_file() else []
-    atomic_write_json(history_path, history + [invocation])
+    record_invocation(history_path, invocation)
     for experiment in tqdm(plan, desc="reproduce", unit="experiment"):
         run_experiment(experiment, base_profile, data_dir, runs_dir, overwrite=overwrite and experiment.name in chosen,
                        iterations=iterations, command=command)
@@ -351,5 +363,5 @@ def main(data_dir: str | Path, out_dir: str | Path, *, profile: str = "cpu", onl
                      bundle=bundle, bundle_out=out_dir / "bundle",
                      overwrite=overwrite)
     invocation.update(finished_utc=_utc_now(), wall_seconds=time.perf_counter() - start)
-    atomic_write_json(history_path, history + [invocation])
+    record_invocation(history_path, invocation)
     return paper_report.write_report(out_dir)

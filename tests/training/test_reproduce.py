@@ -232,3 +232,15 @@ def test_cli_registers_eval_and_reproduce_without_importing_torch():
             "print('torch' in sys.modules)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "False"
+
+
+def test_invocations_of_concurrent_runs_all_survive(tmp_path):
+    path = tmp_path / "invocations.json"
+    first = {"command": "larpose reproduce --only table2", "started_utc": "2026-12-13T15:00:00+00:00"}
+    second = {"command": "larpose reproduce --only table4", "started_utc": "2026-12-13T15:01:00+00:00"}
+    reproduce.record_invocation(path, dict(first))
+    reproduce.record_invocation(path, dict(second))
+    reproduce.record_invocation(path, dict(first, wall_seconds=60.0))  # the first finishes after the second began
+    history = json.loads(path.read_text())
+    assert [h["command"] for h in history] == [first["command"], second["command"]]
+    assert history[0]["wall_seconds"] == 60.0 and "wall_seconds" not in history[1]

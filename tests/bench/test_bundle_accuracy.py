@@ -1,0 +1,64 @@
+"""bench.bundle_accuracy on the smoke pipeline bundle: figures per method that match the ground
+truth, and `--record` writing a bundle's own figures into its manifest."""
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from bench.bundle_accuracy import evaluate_bundle, main, record_metrics  # noqa: E402
+from larpose.bundle import load_manifest  # noqa: E402
+from larpose.data.index import load_split  # noqa: E402
+from larpose.metrics import pose_errors  # noqa: E402
+
+
+@pytest.fixture()
+def bundle_copy(pipeline_bundle, tmp_path):
+    return shutil.copytree(pipeline_bundle, tmp_path / "bundle")
+
+
+def test_figures_are_the_errors_of_its_estimates(pipeline_bundle, pipeline_dataset):
+    figures = evaluate_bundle(pipeline_bundle, pipeline_dataset, iterations=2)
+    labels = load_split(pipeline_dataset, "test")
+    assert figures["frames"] == len(labels)
+    assert set(figures["methods"]) == {"apr", "refined_1", "refined_2"}
+    for name, summary in figures["methods"].items():
+        pose = figures["estimates"][name]
+        pos, rot = pose_errors(pose[:, :3], pose[:, 3:], labels.t, labels.q)
+        medians = [s["median_position_m"] for s in summary["scenes"].values()]
+        assert math.isclose(summary["mean_of_medians"]["position_m"], float(np.mean(medians)))
+        assert min(medians) >= float(pos.min()) - 1e-9 and max(medians) <= float(pos.max()) + 1e-9
+        assert np.all(np.isfinite(rot))
+    assert figures["estimates"]["refined_2"].shape == (len(labels), 7)
+
+
+def test_record_writes_the_bundles_own_figures(bundle_copy, pipeline_dataset):
+    before = load_manifest(bundle_copy)
+    figures = evaluate_bundle(bundle_copy, pipeline_dataset, iterations=1)
+    record_metrics(bundle_copy, figures)
+    after = load_manifest(bundle_copy, verify=True)
+    assert after.bundle_id == before.bundle_id and after.graphs == before.graphs
+    assert after.metrics["methods"] == json.loads(json.dumps(figures["methods"]))
+    assert after.metrics["iterations"] == 1 and after.metrics["frames"] == figures["frames"]
+    assert "float32" in after.metrics["source"]
+    assert before.metrics is None or before.metrics["source"] != after.metrics["source"]
+
+
+def test_record_refuses_another_bundles_figures(bundle_copy, pipeline_dataset, tmp_path):
+    figures = evaluate_bundle(bundle_copy, pipeline_dataset, iterations=0)
+    figures["bundle"]["bundle_id"] = "larpose-000000000000"
+    with pytest.raises(ValueError, match="cannot be recorded"):
+        record_metrics(bundle_copy, figures)
+
+
+def test_cli_records_and_writes_json(bundle_copy, pipeline_dataset, tmp_path, capsys):
+    out = tmp_path / "accuracy.json"
+    assert main([str(bundle_copy), "--data", str(pipeline_dataset), "--iterations", "1", "--out", str(out),
+                 "--record"]) == 0
+    result = json.loads(out.read_text())
+    assert result["bundle"]["methods"] == load_manifest(bundle_copy).metrics["methods"]
+    assert "recorded in" in capsys.readouterr().out
