@@ -20,6 +20,7 @@ from models.ms_transformer import MSTransformer
 from training.datasets import FrameImages, Split, inference_batches
 from training.loop import file_sha256
 from training.profiles import Profile
+from training.transforms import ImageConfig
 
 LATENT_KEYS = ("pose_pred", "scene_pred", "z_x_pred", "z_q_pred", "z_x_gt", "z_q_gt")
 
@@ -48,24 +49,32 @@ def compute_apr_latents(apr: MSTransformer, images: FrameImages, split: Split, b
     return {k: np.concatenate(v) for k, v in chunks.items()}
 
 
-def cache_key(apr_path: Path, split: Split, profile: Profile) -> str:
+def cache_key(apr_path: Path, split: Split, image: ImageConfig) -> str:
     """sha256 of the APR checkpoint, the frames and the input size (what the latents depend on)."""
     digest = hashlib.sha256(file_sha256(apr_path).encode())
     digest.update("\n".join(split.labels.img_path.tolist()).encode())
-    digest.update(repr((profile.image.resize, profile.image.crop, profile.image.mean, profile.image.std)).encode())
+    digest.update(repr((image.resize, image.crop, image.mean, image.std)).encode())
     return digest.hexdigest()
+
+
+def cached_apr_latents(run_dir: Path, split_name: str, split: Split, image: ImageConfig) -> dict[str, np.ndarray] | None:
+    """The cached latents of RUN_DIR/apr.pt over `split`, or None when absent or stale."""
+    path = cache_path(run_dir, split_name)
+    if not path.is_file():
+        return None
+    cached = torch.load(path, map_location="cpu", weights_only=True)
+    if cached.get("key") != cache_key(run_dir / "apr.pt", split, image):
+        return None
+    return {k: cached[k].numpy() for k in LATENT_KEYS}
 
 
 def apr_latents(run_dir: Path, split_name: str, apr: MSTransformer, data_dir: Path, split: Split,
                 profile: Profile) -> dict[str, np.ndarray]:
     """compute_apr_latents, cached in RUN_DIR/cache/apr_latents_<split>.pt (keyed by the APR
     checkpoint's sha256, the frames and the input size; recomputed when any differs)."""
-    path = cache_path(run_dir, split_name)
-    key = cache_key(run_dir / "apr.pt", split, profile)
-    if path.is_file():
-        cached = torch.load(path, map_location="cpu", weights_only=True)
-        if cached.get("key") == key:
-            return {k: cached[k].numpy() for k in LATENT_KEYS}
+    cached = cached_apr_latents(run_dir, split_name, split, profile.image)
+    if cached is not None:
+        return cached
     images = FrameImages(data_dir, split.labels, profile.image)
     latents = compute_apr_latents(apr, images, split, profile.eval_batch_size, desc=f"apr latents ({split_name})")
     write_apr_latents(run_dir, split_name, split, profile, latents)
@@ -80,6 +89,6 @@ def write_apr_latents(run_dir: Path, split_name: str, split: Split, profile: Pro
                       latents: dict[str, np.ndarray]) -> Path:
     """Store latents of RUN_DIR/apr.pt over `split` atomically, keyed as apr_latents reads them."""
     buffer = io.BytesIO()
-    key = cache_key(run_dir / "apr.pt", split, profile)
+    key = cache_key(run_dir / "apr.pt", split, profile.image)
     torch.save(dict({k: torch.from_numpy(v) for k, v in latents.items()}, key=key), buffer)
     return atomic_write_bytes(cache_path(run_dir, split_name), buffer.getvalue())

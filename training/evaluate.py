@@ -81,15 +81,34 @@ NEAREST_ROW = "nearest_row"
 NON_POSE_KEYS = ("scene", NEAREST_ROW)
 
 
+def uses_cached_apr(rpr: PAERPR | None, apr_outputs: dict[str, np.ndarray] | None) -> bool:
+    """Whether localize_frames can take the APR's part from `apr_outputs` alone: with no RPR or a
+    "shared" one, the APR's estimate, scene and that scene's latents are all the refinement needs."""
+    return apr_outputs is not None and (rpr is None or rpr.config.visual_encoder == "shared")
+
+
+def _cached_batch(rpr: PAERPR | None, apr_outputs: dict[str, np.ndarray], rows: np.ndarray, iterations: int):
+    """_localize_batch from the frozen APR's cached outputs of these frames (no image is read)."""
+    scene = torch.from_numpy(apr_outputs["scene_pred"][rows])
+    pose = _unit_pose(torch.from_numpy(apr_outputs["pose_pred"][rows]))
+    if rpr is None or iterations == 0:
+        return [pose], scene, None
+    latents = (torch.from_numpy(apr_outputs["z_x_pred"][rows]), torch.from_numpy(apr_outputs["z_q_pred"][rows]))
+    return [pose] + refine_iterations(rpr, latents, pose, scene, iterations), scene, latents
+
+
 def localize_frames(apr: MSTransformer, rpr: PAERPR | None, images: FrameImages, rows: np.ndarray,
                     iterations: int, batch_size: int, desc: str = "localize", *,
-                    nearest_db: Split | None = None) -> dict[str, np.ndarray]:
+                    nearest_db: Split | None = None,
+                    apr_outputs: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Per-frame estimates of the frames `rows`: {"apr": (N, 7), "refined_1": ..., "scene": (N,)}.
 
     With `nearest_db` (and an RPR), also "nearest" (N, 7), the database pose nearest each APR
     estimate within its estimated scene, "nearest_refined_1".. (refinements started from it) and
-    "nearest_row" (N,) its row in `nearest_db`. Models are put in eval mode. Poses are float64
-    [t, unit q w >= 0]."""
+    "nearest_row" (N,) its row in `nearest_db`. `apr_outputs`: the frozen APR's cached outputs over
+    all frames of `images` (training.apr_cache); where ``uses_cached_apr``, no image is decoded and
+    the APR does not run (the same numbers: the cache holds its test-transform outputs). Models are
+    put in eval mode. Poses are float64 [t, unit q w >= 0]."""
     apr.eval()
     if rpr is not None:
         rpr.eval()
@@ -99,8 +118,12 @@ def localize_frames(apr: MSTransformer, rpr: PAERPR | None, images: FrameImages,
     with_nearest = nearest_db is not None and steps > 0
     keys = names + (nearest_names + [NEAREST_ROW] if with_nearest else []) + ["scene"]
     chunks: dict[str, list[np.ndarray]] = {n: [] for n in keys}
+    cached = uses_cached_apr(rpr, apr_outputs)
     for batch in tqdm(inference_batches(len(rows), batch_size), desc=desc, unit="batch", leave=False):
-        poses, scene, latents = _localize_batch(apr, rpr, images.test_batch(rows[batch]), steps)
+        if cached:
+            poses, scene, latents = _cached_batch(rpr, apr_outputs, rows[batch], steps)
+        else:
+            poses, scene, latents = _localize_batch(apr, rpr, images.test_batch(rows[batch]), steps)
         for name, pose in zip(names, poses):
             chunks[name].append(pose.double().numpy())
         chunks["scene"].append(scene.numpy())

@@ -5,7 +5,9 @@ built on these very apr.pt and pae.pt) and runs ``training.evaluate.localize_fra
 split (test transform, ground-truth scene hidden): the APR alone, 1..N refinements from the APR
 estimate, and the paper's Table 3 variant, refinements from the training pose nearest the APR
 estimate (the database is the training labels the run was trained on, its subset included).
-Without rpr.pt only ``iterations=0`` (the APR alone) is possible. Writes into RUN_DIR/eval/ (or
+Without rpr.pt only ``iterations=0`` (the APR alone) is possible. Where RUN_DIR/cache/ holds the
+frozen APR's outputs over the split (training.apr_cache, still valid for apr.pt) and the RPR uses
+the "shared" visual encoder, they stand in for running the APR on every image. Writes into RUN_DIR/eval/ (or
 `out`), atomically:
 
 - ``<split>_frames.csv``: one row per frame: image, scene, estimated scene, ground truth, and per
@@ -37,7 +39,8 @@ from models.ms_transformer import MSTransformer
 from models.pae_rpr import PAERPR
 from training.checkpoint import check_same_dataset, dataset_hash, dataset_info, load_checkpoint, versions
 from training.datasets import FrameImages, Split, load_dataset
-from training.evaluate import NEAREST_ROW, NON_POSE_KEYS, headline, localize_frames, score
+from training.apr_cache import cached_apr_latents
+from training.evaluate import NEAREST_ROW, NON_POSE_KEYS, headline, localize_frames, score, uses_cached_apr
 from training.loop import file_sha256, parent_record, torch_threads
 from training.train_apr import load_apr
 from training.train_rpr import load_rpr
@@ -151,10 +154,11 @@ def main(run_dir: str | Path, data_dir: str | Path, *, iterations: int = 3, spli
     run = load_run(run_dir, data_dir, scene_list, with_rpr=iterations > 0)
     _, train, test = load_dataset(data_dir, run.subset, run.seed)
     frames = test if split == "test" else train
+    apr_outputs = cached_apr_latents(run_dir, split, frames, run.image)
     with torch_threads(threads) if threads is not None else contextlib.nullcontext():
         estimates = localize_frames(run.apr, run.rpr, FrameImages(data_dir, frames.labels, run.image),
                                     np.arange(len(frames)), iterations, batch_size or run.batch_size,
-                                    desc=f"eval {split}", nearest_db=train)
+                                    desc=f"eval {split}", nearest_db=train, apr_outputs=apr_outputs)
     metrics = score(estimates, frames, scene_list)
     header, rows = frames_table(estimates, frames, scene_list, database=train)
     csv_path = write_frames_csv(out_dir / frames_csv_name(split), header, rows)
@@ -173,6 +177,7 @@ def main(run_dir: str | Path, data_dir: str | Path, *, iterations: int = 3, spli
         "checkpoints": run.checkpoints,
         "dataset": dataset_info(data_dir),
         "image": {"resize": run.image.resize, "crop": run.image.crop},
+        "apr_outputs": "cache" if uses_cached_apr(run.rpr, apr_outputs) else "computed",
         "versions": versions(),
         "seconds": time.perf_counter() - start,
     }

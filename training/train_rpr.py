@@ -187,8 +187,10 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
         step=step,
     )
     test_images = FrameImages(data_dir, test.labels, profile.image)
+    shared = stage.model.visual_encoder == "shared"
+    test_latents = apr_latents(run_dir, "test", apr, data_dir, test, profile) if shared else None
     estimates = localize_frames(apr, rpr, test_images, np.arange(len(test)), stage.eval_iterations,
-                                profile.eval_batch_size, desc="rpr test")
+                                profile.eval_batch_size, desc="rpr test", apr_outputs=test_latents)
     metrics = {"test": score(estimates, test, scene_list),
                "pairs": {"camnet": len(camnet) if camnet is not None else 0,
                          "perturbed_per_epoch": len(epoch_pairs(0)) - (len(camnet) if camnet is not None else 0)}}

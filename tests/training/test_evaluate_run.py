@@ -19,7 +19,15 @@ from larpose.pose import orientation_error_deg, position_error_m  # noqa: E402
 from training import evaluate_run  # noqa: E402
 from training.checkpoint import load_checkpoint  # noqa: E402
 from training.datasets import FrameImages, Split, load_dataset  # noqa: E402
-from training.evaluate import NEAREST_ROW, localize_frames, query_latents, retrieve_nearest, score  # noqa: E402
+from training.apr_cache import apr_latents, cached_apr_latents  # noqa: E402
+from training.evaluate import (  # noqa: E402
+    NEAREST_ROW,
+    localize_frames,
+    query_latents,
+    retrieve_nearest,
+    score,
+    uses_cached_apr,
+)
 from training.profiles import SMOKE  # noqa: E402
 from training.train_apr import load_apr  # noqa: E402
 from training.train_rpr import load_rpr  # noqa: E402
@@ -76,6 +84,33 @@ def test_nearest_variant_refines_from_the_retrieved_training_pose(smoke_run, tin
     assert not np.allclose(out["nearest_refined_1"], out["refined_1"], atol=1e-4)
 
 
+def test_cached_apr_outputs_give_the_same_estimates_without_images(smoke_run, tiny_dataset):
+    apr, rpr = load_apr(smoke_run / "apr.pt"), load_rpr(smoke_run / "rpr.pt")
+    assert rpr.config.visual_encoder == "shared"
+    _, train, test = load_dataset(tiny_dataset)
+    images = FrameImages(tiny_dataset, test.labels, SMOKE.image)
+    rows = np.arange(len(test))
+    computed = localize_frames(apr, rpr, images, rows, 2, 16, nearest_db=train)
+    cache = apr_latents(smoke_run, "test", apr, tiny_dataset, test, SMOKE)
+    assert uses_cached_apr(rpr, cache) and uses_cached_apr(None, cache) and not uses_cached_apr(rpr, None)
+
+    class NoImages(FrameImages):
+        def test_batch(self, rows):
+            raise AssertionError("an image was read although the APR outputs are cached")
+
+    cached = localize_frames(apr, rpr, NoImages(tiny_dataset, test.labels, SMOKE.image), rows, 2, 16,
+                             nearest_db=train, apr_outputs=cache)
+    assert list(cached) == list(computed)
+    for name in computed:
+        np.testing.assert_allclose(cached[name], computed[name], atol=1e-5, err_msg=name)
+    # A cache of another APR would give other numbers: it is keyed by apr.pt's sha256.
+    other = tiny_dataset.parent / "other-run"
+    shutil.copytree(smoke_run, other, dirs_exist_ok=True)
+    torch.save({"changed": torch.zeros(1)}, other / "apr.pt")
+    assert cached_apr_latents(other, "test", test, SMOKE.image) is None
+    assert cached_apr_latents(smoke_run, "test", test, SMOKE.image) is not None
+
+
 def _read_csv(path):
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
@@ -86,6 +121,7 @@ def test_eval_command_writes_frames_csv_and_summary(smoke_run, tiny_dataset, tmp
     shutil.copytree(smoke_run, run, ignore=shutil.ignore_patterns("cache", "pairs"))
     assert cli_main(["eval", str(run), "--data", str(tiny_dataset), "--iterations", "3", "--threads", "1"]) == 0
     summary = json.loads((run / "eval" / "test_summary.json").read_text())
+    assert summary["apr_outputs"] == "computed"  # no cache/ was copied
     methods = ["apr", "refined_1", "refined_2", "refined_3", "nearest", "nearest_refined_1", "nearest_refined_2",
                "nearest_refined_3"]
     assert list(summary["methods"]) == methods and summary["iterations"] == 3
