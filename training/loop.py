@@ -87,28 +87,52 @@ def resume_key(train_config: dict[str, Any]) -> dict[str, Any]:
     return key
 
 
+def frozen(module: nn.Module) -> nn.Module:
+    """`module` with every parameter's requires_grad off (the optimizer of run_epochs skips them)."""
+    for p in module.parameters():
+        p.requires_grad_(False)
+    return module
+
+
+def run_stage(name: str, profile: Profile, data_dir: str | Path, run_dir: str | Path,
+              train: Callable[[Profile, Path, Path, float | None], Path], *, subset: float | None,
+              overwrite: bool, parents: Sequence[str] = ()) -> Path:
+    """A stage's ``main``: RUN_DIR/<name>.pt as it is when finished with this configuration, data
+    and parent checkpoints (existing_final), else `train(profile, data_dir, run_dir, subset)` under
+    the profile's torch thread count. Returns the final checkpoint's path."""
+    data_dir, run_dir = Path(data_dir), Path(run_dir)
+    kept = existing_final(run_dir, name, overwrite, train_config(profile, name, subset), data_dir, parents=parents)
+    if kept is not None:
+        return kept
+    with torch_threads(profile.num_threads):
+        return train(profile, data_dir, run_dir, subset)
+
+
 def run_epochs(
     *,
+    run_dir: Path,
     name: str,
-    last_path: Path,
     header: dict[str, Any],
     model: nn.Module,
     loss_module: nn.Module,
-    train_modules: Sequence[nn.Module],
-    params: Sequence[nn.Parameter],
     optim: OptimConfig,
     seed: int,
     batches: Callable[[int], Sequence[Any]],
     step: StepFn,
+    train_modules: Sequence[nn.Module] | None = None,
 ) -> TrainResult:
-    """Train `optim.epochs` epochs (resuming from `last_path` if it holds earlier epochs).
+    """Train `optim.epochs` epochs, each saved to RUN_DIR/<name>_last.pt (resumed from there if it
+    holds earlier epochs).
 
     header: the checkpoint fields fixed for the stage (kind, model_config, scenes, dataset,
     train_config, versions and any extras); model: saved as "state_dict"; loss_module: its
-    learnable weights saved as "loss_state"; train_modules: put in train mode each epoch (every
-    other module of `model` stays as the caller set it, e.g. frozen parts in eval mode);
-    params: what the optimizer updates; batches(epoch): that epoch's batches; step(batch, epoch).
+    learnable weights saved as "loss_state". The optimizer updates the parameters of `model` that
+    require grad, then the loss's. train_modules (default: [model]): put in train mode each epoch
+    (every other module stays as the caller set it, e.g. frozen parts in eval mode).
+    batches(epoch): that epoch's batches; step(batch, epoch): the losses of one batch.
     """
+    last_path = run_dir / f"{name}_last.pt"
+    params = [p for p in model.parameters() if p.requires_grad] + list(loss_module.parameters())
     optimizer, scheduler = make_optimizer(params, optim)
     start_epoch, total_steps, history = 0, 0, []
     if last_path.is_file():
@@ -126,7 +150,7 @@ def run_epochs(
     checkpoint = None
     for epoch in range(start_epoch, optim.epochs):
         torch.manual_seed(epoch_torch_seed(seed, epoch))
-        for module in train_modules:
+        for module in train_modules or [model]:
             module.train()
         epoch_batches = batches(epoch)
         sums: dict[str, float] = {}

@@ -22,14 +22,7 @@ from training.apr_cache import compute_apr_latents, write_apr_latents
 from training.checkpoint import load_checkpoint
 from training.datasets import FrameImages, epoch_batches, load_dataset
 from training.evaluate import headline, score
-from training.loop import (
-    existing_final,
-    finish_stage,
-    run_epochs,
-    stage_header,
-    torch_threads,
-    train_config,
-)
+from training.loop import finish_stage, run_epochs, run_stage, stage_header, train_config
 from training.profiles import Profile
 
 log = logging.getLogger(__name__)
@@ -47,12 +40,7 @@ def load_apr(path: Path) -> MSTransformer:
 
 def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset: float | None = None,
          overwrite: bool = False) -> Path:
-    data_dir, run_dir = Path(data_dir), Path(run_dir)
-    kept = existing_final(run_dir, NAME, overwrite, train_config(profile, NAME, subset), data_dir)
-    if kept is not None:
-        return kept
-    with torch_threads(profile.num_threads):
-        return _train(profile, data_dir, run_dir, subset)
+    return run_stage(NAME, profile, data_dir, run_dir, _train, subset=subset, overwrite=overwrite)
 
 
 def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None) -> Path:
@@ -78,13 +66,11 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
                 "scene_nll": nll}
 
     result = run_epochs(
+        run_dir=run_dir,
         name=NAME,
-        last_path=run_dir / f"{NAME}_last.pt",
         header=stage_header("apr", config, scene_list, data_dir, train_config(profile, NAME, subset)),
         model=model,
         loss_module=loss,
-        train_modules=[model, loss],
-        params=list(model.parameters()) + list(loss.parameters()),
         optim=stage.optim,
         seed=profile.seed,
         batches=batches,

@@ -31,6 +31,7 @@ from training.evaluate import evaluate_retrieval_rpr, headline, localize_frames,
 from training.loop import (
     existing_final,
     finish_stage,
+    frozen,
     parent_record,
     run_epochs,
     stage_header,
@@ -93,9 +94,7 @@ def _train_all(profile: Profile, data_dir: Path, run_dir: Path, subset: float | 
             def relative(query: torch.Tensor, ref: np.ndarray, scene: np.ndarray, model=model) -> torch.Tensor:
                 return model(query, train_images.test_batch(ref))
         else:
-            pae = load_pae(run_dir / "pae.pt")
-            for p in pae.parameters():
-                p.requires_grad_(False)
+            pae = frozen(load_pae(run_dir / "pae.pt"))
             model = ConcatPAERPR(stage.concat_pae_rpr, pae)
             config = stage.concat_pae_rpr
 
@@ -140,13 +139,11 @@ def _train(name: str, run_dir: Path, profile: Profile, model: nn.Module, loss: C
         return {"loss": total, "l_x": l_x, "l_q": l_q}
 
     return run_epochs(
+        run_dir=run_dir,
         name=name,
-        last_path=run_dir / f"{name}_last.pt",
         header=header,
         model=model,
         loss_module=loss,
-        train_modules=[model],
-        params=[p for p in model.parameters() if p.requires_grad] + list(loss.parameters()),
         optim=stage.optim,
         seed=profile.seed,
         batches=batches,

@@ -24,15 +24,7 @@ from training.apr_cache import apr_latents
 from training.checkpoint import load_checkpoint
 from training.datasets import epoch_batches, load_dataset
 from training.evaluate import evaluate_pae, headline
-from training.loop import (
-    existing_final,
-    finish_stage,
-    parent_record,
-    run_epochs,
-    stage_header,
-    torch_threads,
-    train_config,
-)
+from training.loop import finish_stage, frozen, parent_record, run_epochs, run_stage, stage_header, train_config
 from training.profiles import Profile
 from training.train_apr import load_apr
 
@@ -47,12 +39,7 @@ def load_pae(path: Path) -> PoseAutoEncoder:
 
 def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset: float | None = None,
          overwrite: bool = False) -> Path:
-    data_dir, run_dir = Path(data_dir), Path(run_dir)
-    kept = existing_final(run_dir, NAME, overwrite, train_config(profile, NAME, subset), data_dir, parents=("apr",))
-    if kept is not None:
-        return kept
-    with torch_threads(profile.num_threads):
-        return _train(profile, data_dir, run_dir, subset)
+    return run_stage(NAME, profile, data_dir, run_dir, _train, subset=subset, overwrite=overwrite, parents=("apr",))
 
 
 def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None) -> Path:
@@ -61,9 +48,7 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     stage = profile.pae
     scene_list, train, test = load_dataset(data_dir, subset, profile.seed)
     parents = parent_record(run_dir, "apr", data_dir=data_dir, scene_list=scene_list)
-    apr = load_apr(run_dir / "apr.pt")
-    for p in apr.parameters():
-        p.requires_grad_(False)
+    apr = frozen(load_apr(run_dir / "apr.pt"))
     cache = {k: torch.from_numpy(v) for k, v in apr_latents(run_dir, "train", apr, data_dir, train, profile).items()}
     config = stage.model_config(len(scene_list), apr.config.d_model)
     torch.manual_seed(profile.seed)
@@ -89,13 +74,11 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
                 "pose_loss": pose_loss, "l_x": l_x, "l_q": l_q}
 
     result = run_epochs(
+        run_dir=run_dir,
         name=NAME,
-        last_path=run_dir / f"{NAME}_last.pt",
         header=stage_header("pae", config, scene_list, data_dir, train_config(profile, NAME, subset), parents=parents),
         model=pae,
         loss_module=loss,
-        train_modules=[pae],
-        params=list(pae.parameters()) + list(loss.parameters()),
         optim=stage.optim,
         seed=profile.seed,
         batches=batches,

@@ -31,15 +31,7 @@ from models.pose_autoencoder import PAEConfig
 from training.checkpoint import load_checkpoint
 from training.datasets import FrameImages, Split, epoch_batches, load_dataset
 from training.evaluate import headline, localize_frames, score
-from training.loop import (
-    existing_final,
-    finish_stage,
-    parent_record,
-    run_epochs,
-    stage_header,
-    torch_threads,
-    train_config,
-)
+from training.loop import finish_stage, frozen, parent_record, run_epochs, run_stage, stage_header, train_config
 from training.pairs import (
     Pairs,
     Perturbation,
@@ -94,13 +86,8 @@ def load_rpr(path: Path) -> PAERPR:
 
 def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset: float | None = None,
          overwrite: bool = False) -> Path:
-    data_dir, run_dir = Path(data_dir), Path(run_dir)
-    kept = existing_final(run_dir, NAME, overwrite, train_config(profile, NAME, subset), data_dir,
-                          parents=("apr", "pae"))
-    if kept is not None:
-        return kept
-    with torch_threads(profile.num_threads):
-        return _train(profile, data_dir, run_dir, subset)
+    return run_stage(NAME, profile, data_dir, run_dir, _train, subset=subset, overwrite=overwrite,
+                     parents=("apr", "pae"))
 
 
 def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None) -> Path:
@@ -108,9 +95,7 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     stage = profile.rpr
     scene_list, train, test = load_dataset(data_dir, subset, profile.seed)
     parents = parent_record(run_dir, "apr", "pae", data_dir=data_dir, scene_list=scene_list)
-    apr = load_apr(run_dir / "apr.pt")
-    for p in apr.parameters():
-        p.requires_grad_(False)
+    apr = frozen(load_apr(run_dir / "apr.pt"))
     latents = {k: torch.from_numpy(v) for k, v in apr_latents(run_dir, "train", apr, data_dir, train, profile).items()}
 
     camnet = None
@@ -174,13 +159,11 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
         pairs_file=pairs_file.name if pairs_file is not None else None,
     )
     result = run_epochs(
+        run_dir=run_dir,
         name=NAME,
-        last_path=run_dir / f"{NAME}_last.pt",
         header=header,
         model=rpr,
         loss_module=loss,
-        train_modules=[rpr],
-        params=[p for p in rpr.parameters() if p.requires_grad] + list(loss.parameters()),
         optim=stage.optim,
         seed=profile.seed,
         batches=batches,
