@@ -24,6 +24,10 @@ def test_default_bundle_has_a_sample_per_scene_and_its_figures():
     assert sorted(s.scene for s in manifest.samples) == sorted(manifest.scenes)
     methods = manifest.metrics["methods"]
     assert {"apr", f"refined_{manifest.default_iterations}"} <= set(methods)
+    # The figures are this bundle's own (bench.bundle_accuracy --record), not its float32 parent's.
+    precision = "int8" if manifest.quantized else "float32"
+    assert f"onnxruntime ({precision}" in manifest.metrics["source"]
+    assert manifest.metrics["iterations"] == manifest.default_iterations
 
 
 def test_default_bundle_localizes_its_samples_consistently_with_its_manifest():
