@@ -390,9 +390,13 @@ def figure_section(results: Results) -> tuple[list[str], list[Finding]]:
     frames_csv = run_dir / result["eval"]["frames_csv"]
     errors = read_frame_errors(frames_csv, (APR_METHOD, method))
     scenes = list(result["eval"]["methods"][APR_METHOD]["scenes"])
-    figure = cdf_figure(errors, scenes, method, results.out_dir)
+    figure = cdf_figure(errors, scenes, method, results.out_dir, CDF_LIMITS, "cdf.png")
+    scale = scale_limits(errors)
+    scaled = cdf_figure(errors, scenes, method, results.out_dir, scale, "cdf_scale.png")
     lines += [f"APR (red) and refined with {result['eval']['iterations']} iterations (dashed black), truncated at "
-              f"{CDF_LIMITS[0]} m and {CDF_LIMITS[1]:g}° as the paper's figure.", "", f"![cdf]({figure})", ""]
+              f"{CDF_LIMITS[0]} m and {CDF_LIMITS[1]:g}° as the paper's figure.", "", f"![cdf]({figure})", "",
+              f"The same at this benchmark's scale (up to {scale[0]:g} m and {scale[1]:g}°, about the APR's 90th "
+              "percentile):", "", f"![cdf at scale]({scaled})", ""]
     rows, wins = [], [0, 0]
     for scene in scenes:
         a = result["eval"]["methods"][APR_METHOD]["scenes"][scene]
@@ -411,16 +415,34 @@ def figure_section(results: Results) -> tuple[list[str], list[Finding]]:
     return lines, findings
 
 
-def cdf_figure(errors: dict[str, np.ndarray], scenes: Sequence[str], method: str, out_dir: Path) -> str:
-    """figures/cdf.png: one row per scene, position (left) and orientation (right) CDFs."""
+def nice_ceiling(value: float) -> float:
+    """The smallest 1, 2, ..., 9 times a power of ten that is >= value (> 0)."""
+    exponent = math.floor(math.log10(value))
+    return float(f"{math.ceil(round(value / 10.0 ** exponent, 9))}e{exponent}")
+
+
+def scale_limits(errors: dict[str, np.ndarray]) -> tuple[float, float]:
+    """CDF limits (m, deg) at the APR's 90th-percentile errors over all frames, rounded up."""
+    limits = []
+    for suffix, fallback in (("position_error_m", CDF_LIMITS[0]), ("orientation_error_deg", CDF_LIMITS[1])):
+        finite = errors[f"{APR_METHOD}_{suffix}"][np.isfinite(errors[f"{APR_METHOD}_{suffix}"])]
+        p90 = float(np.percentile(finite, 90)) if finite.size else 0.0
+        limits.append(nice_ceiling(p90) if p90 > 0 else fallback)
+    return limits[0], limits[1]
+
+
+def cdf_figure(errors: dict[str, np.ndarray], scenes: Sequence[str], method: str, out_dir: Path,
+               limits: tuple[float, float], name: str) -> str:
+    """figures/<name>: one row per scene, position (left) and orientation (right) CDFs up to
+    `limits` (m, deg)."""
     fig = Figure(figsize=(8, 2.2 * len(scenes)))
     for row, scene in enumerate(scenes):
         mask = errors["scene"] == scene
-        for col, (suffix, upper, unit) in enumerate((("position_error_m", CDF_LIMITS[0], "m"),
-                                                     ("orientation_error_deg", CDF_LIMITS[1], "deg"))):
+        for col, (suffix, upper, unit) in enumerate((("position_error_m", limits[0], "m"),
+                                                     ("orientation_error_deg", limits[1], "deg"))):
             ax = fig.add_subplot(len(scenes), 2, 2 * row + col + 1)
-            for name, label, style in ((APR_METHOD, "APR", "r-"), (method, "refined", "k--")):
-                x, y = cdf(errors[f"{name}_{suffix}"][mask], upper)
+            for shown, label, style in ((APR_METHOD, "APR", "r-"), (method, "refined", "k--")):
+                x, y = cdf(errors[f"{shown}_{suffix}"][mask], upper)
                 ax.plot(x, y, style, label=label)
             ax.set_xlim(0, upper)
             ax.set_ylim(0, 1)
@@ -429,7 +451,7 @@ def cdf_figure(errors: dict[str, np.ndarray], scenes: Sequence[str], method: str
             if row == 0 and col == 0:
                 ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
-    return _save(fig, out_dir, "cdf.png")
+    return _save(fig, out_dir, name)
 
 
 def table3_section(results: Results) -> tuple[list[str], list[Finding]]:

@@ -114,8 +114,10 @@ def test_smoke_table3_writes_results_report_and_cdf(reproduced):
     assert "## Table 1" in text and "--only table1`._" in text  # not run: the report says how to fill it
     assert "larpose reproduce --data" in text and results["dataset"]["hash"] in text
 
-    with Image.open(out / "figures" / "cdf.png") as png:
-        assert png.format == "PNG" and png.size == (800, 440)  # 2 scenes x 2 columns, 100 dpi
+    for name in ("cdf.png", "cdf_scale.png"):
+        with Image.open(out / "figures" / name) as png:
+            assert png.format == "PNG" and png.size == (800, 440)  # 2 scenes x 2 columns, 100 dpi
+    assert "![cdf at scale](figures/cdf_scale.png)" in text
     errors = paper_report.read_frame_errors(run_dir / "eval" / "test_frames.csv", ["apr", "refined_3"])
     for scene, summary in methods["refined_3"]["scenes"].items():
         assert np.median(errors["refined_3_position_error_m"][errors["scene"] == scene]) == pytest.approx(
@@ -244,3 +246,11 @@ def test_invocations_of_concurrent_runs_all_survive(tmp_path):
     history = json.loads(path.read_text())
     assert [h["command"] for h in history] == [first["command"], second["command"]]
     assert history[0]["wall_seconds"] == 60.0 and "wall_seconds" not in history[1]
+
+
+def test_cdf_scale_is_the_apr_90th_percentile_rounded_up():
+    assert [paper_report.nice_ceiling(v) for v in (0.23, 1.0, 1.7, 2.01, 38.0, 0.0004)] == pytest.approx(
+        [0.3, 1.0, 2.0, 3.0, 40.0, 0.0004])
+    pos = np.array([0.1] * 9 + [5.0, np.inf])
+    errors = {"apr_position_error_m": pos, "apr_orientation_error_deg": np.array([12.0] * 11)}
+    assert paper_report.scale_limits(errors) == (0.6, 20.0)  # the 90th percentile of the finite errors: 0.59
