@@ -422,12 +422,14 @@ def nice_ceiling(value: float) -> float:
 
 
 def scale_limits(errors: dict[str, np.ndarray]) -> tuple[float, float]:
-    """CDF limits (m, deg) at the APR's 90th-percentile errors over all frames, rounded up."""
+    """CDF limits (m, deg) at the APR's 90th-percentile errors over all frames, rounded up (an
+    orientation error is at most 180 degrees)."""
     limits = []
-    for suffix, fallback in (("position_error_m", CDF_LIMITS[0]), ("orientation_error_deg", CDF_LIMITS[1])):
+    for suffix, fallback, cap in (("position_error_m", CDF_LIMITS[0], math.inf),
+                                  ("orientation_error_deg", CDF_LIMITS[1], 180.0)):
         finite = errors[f"{APR_METHOD}_{suffix}"][np.isfinite(errors[f"{APR_METHOD}_{suffix}"])]
         p90 = float(np.percentile(finite, 90)) if finite.size else 0.0
-        limits.append(nice_ceiling(p90) if p90 > 0 else fallback)
+        limits.append(min(nice_ceiling(p90), cap) if p90 > 0 else fallback)
     return limits[0], limits[1]
 
 

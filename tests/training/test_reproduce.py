@@ -254,3 +254,5 @@ def test_cdf_scale_is_the_apr_90th_percentile_rounded_up():
     pos = np.array([0.1] * 9 + [5.0, np.inf])
     errors = {"apr_position_error_m": pos, "apr_orientation_error_deg": np.array([12.0] * 11)}
     assert paper_report.scale_limits(errors) == (0.6, 20.0)  # the 90th percentile of the finite errors: 0.59
+    errors["apr_orientation_error_deg"] = np.array([150.0] * 11)
+    assert paper_report.scale_limits(errors)[1] == 180.0
