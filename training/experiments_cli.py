@@ -59,6 +59,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     reproduce.add_argument("--out", type=Path, required=True, help="report folder (runs go to OUT/runs/)")
     reproduce.add_argument("--only", action="append", choices=SELECTIONS, default=None,
                            help="run only this part (repeatable); the report shows every finished part")
+    reproduce.add_argument("--run", action="append", dest="runs", metavar="NAME", default=None,
+                           help="only this experiment of the selection, e.g. frac30-s1 (repeatable)")
     reproduce.add_argument("--profile", choices=PROFILE_NAMES, default="cpu", help="training recipe")
     reproduce.add_argument("--seeds", type=_count(1), default=1, help="seeds per Table 2 fraction")
     reproduce.add_argument("--iterations", type=_count(1), default=3, help="refinement iterations evaluated")
@@ -96,5 +98,5 @@ def _reproduce(args: argparse.Namespace) -> int:
     from training.reproduce import main
 
     print(main(args.data, args.out, profile=args.profile, only=args.only, seeds=args.seeds,
-               iterations=args.iterations, overwrite=args.overwrite, bundle=args.bundle))
+               iterations=args.iterations, overwrite=args.overwrite, bundle=args.bundle, runs=args.runs))
     return 0

@@ -163,10 +163,17 @@ def experiments(profile: Profile, seeds: int = 1) -> tuple[Experiment, ...]:
     return tuple(plan[:1] + variants + plan[1:])
 
 
-def select(plan: Sequence[Experiment], only: Sequence[str] | None) -> tuple[list[Experiment], set[str]]:
-    """(experiments to run in order, with the runs they start from; the names selected themselves)."""
+def select(plan: Sequence[Experiment], only: Sequence[str] | None,
+           names: Sequence[str] | None = None) -> tuple[list[Experiment], set[str]]:
+    """(experiments to run in order, with the runs they start from; the names selected themselves).
+    `only`: report sections (SELECTIONS); `names`: experiment names, narrowing the selection further."""
     sections = set(SECTIONS) if not only else {s for sel in only for s in _expand(sel)}
     chosen = {e.name for e in plan if sections & set(e.sections)}
+    if names:
+        unknown = sorted(set(names) - {e.name for e in plan})
+        if unknown:
+            raise ValueError(f"unknown experiment(s) {unknown}; this plan has {[e.name for e in plan]}")
+        chosen &= set(names)
     needed = set(chosen)
     by_name = {e.name: e for e in plan}
     for name in list(chosen):
@@ -312,10 +319,11 @@ def dataset_overview(data_dir: Path) -> dict[str, Any]:
 
 
 def command_line(data_dir: Path, out_dir: Path, profile: str, only: Sequence[str] | None, seeds: int,
-                 iterations: int, overwrite: bool, bundle: Path | None) -> str:
+                 iterations: int, overwrite: bool, bundle: Path | None, runs: Sequence[str] | None = None) -> str:
     """The ``larpose reproduce`` command equivalent to these arguments (recorded in the results)."""
     parts = ["larpose", "reproduce", "--data", str(data_dir), "--out", str(out_dir), "--profile", profile]
     parts += [a for s in only or () for a in ("--only", s)]
+    parts += [a for name in runs or () for a in ("--run", name)]
     parts += ["--seeds", str(seeds), "--iterations", str(iterations)]
     parts += ["--bundle", str(bundle)] if bundle is not None else []
     parts += ["--overwrite"] if overwrite else []
@@ -336,17 +344,18 @@ def record_invocation(path: Path, invocation: dict[str, Any]) -> Path:
 
 
 def main(data_dir: str | Path, out_dir: str | Path, *, profile: str = "cpu", only: Sequence[str] | None = None,
-         seeds: int = 1, iterations: int = 3, overwrite: bool = False, bundle: str | Path | None = None) -> Path:
-    """Run (or keep) the selected experiments, measure the runtime, write the report; returns
-    OUT/paper-reproduction.md."""
+         seeds: int = 1, iterations: int = 3, overwrite: bool = False, bundle: str | Path | None = None,
+         runs: Sequence[str] | None = None) -> Path:
+    """Run (or keep) the selected experiments (`only` sections, narrowed to the experiments named in
+    `runs`), measure the runtime, write the report; returns OUT/paper-reproduction.md."""
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     bundle = Path(bundle) if bundle is not None else None
     runs_dir = out_dir / "runs"
-    command = command_line(data_dir, out_dir, profile, only, seeds, iterations, overwrite, bundle)
+    command = command_line(data_dir, out_dir, profile, only, seeds, iterations, overwrite, bundle, runs)
     base_profile = get_profile(profile)
-    plan, chosen = select(experiments(base_profile, seeds), only)
+    plan, chosen = select(experiments(base_profile, seeds), only, runs)
     invocation = {"command": command, "profile": profile, "seeds": seeds, "iterations": iterations,
-                  "only": list(only) if only else None, "experiments": [e.name for e in plan],
+                  "only": list(only) if only else None, "runs": list(runs) if runs else None, "experiments": [e.name for e in plan],
                   "dataset": dataset_overview(data_dir), "versions": versions(),
                   "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                               "torch_threads": base_profile.num_threads},
@@ -357,7 +366,7 @@ def main(data_dir: str | Path, out_dir: str | Path, *, profile: str = "cpu", onl
     for experiment in tqdm(plan, desc="reproduce", unit="experiment"):
         run_experiment(experiment, base_profile, data_dir, runs_dir, overwrite=overwrite and experiment.name in chosen,
                        iterations=iterations, command=command)
-    if not only or "runtime" in only:
+    if (not only and not runs) or (only and "runtime" in only):
         base = next(e for e in plan if e.name == BASE)
         runtime.main(runs_dir / BASE, data_dir, out_dir / runtime.RESULTS_NAME, profile=profile_for(base, base_profile),
                      bundle=bundle, bundle_out=out_dir / "bundle",

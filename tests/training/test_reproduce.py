@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -85,6 +86,16 @@ def test_selection_pulls_in_the_runs_it_starts_from():
     assert [e.name for e in run] == [reproduce.BASE, "baselines"] and chosen == {"baselines"}
     with pytest.raises(ValueError, match="unknown selection 'table9'"):
         reproduce.select(plan, ["table9"])
+    # --run narrows a selection to named experiments, e.g. a second seed of two Table 2 fractions.
+    plan = reproduce.experiments(RECIPE, seeds=2)
+    run, chosen = reproduce.select(plan, ["table2"], ["frac30-s1", "frac50-s1"])
+    assert [e.name for e in run] == ["frac50-s1", "frac30-s1"] and chosen == {"frac30-s1", "frac50-s1"}
+    run, chosen = reproduce.select(plan, ["table4"], ["rpr-layers8"])
+    assert [e.name for e in run] == [reproduce.BASE, "rpr-layers8"] and chosen == {"rpr-layers8"}
+    with pytest.raises(ValueError, match="unknown experiment"):
+        reproduce.select(plan, None, ["frac30-s9"])
+    assert "--run frac30-s1" in reproduce.command_line(Path("d"), Path("o"), "cpu", ["table2"], 2, 3, False, None,
+                                                        ["frac30-s1"])
     assert experiments_cli.SELECTIONS == reproduce.SELECTIONS
 
 
