@@ -56,17 +56,21 @@ def test_builds_checks_and_installs_the_int8_bundle(tmp_path, pipeline_dataset, 
     fp32, installed = load_manifest(work / "bundle-fp32"), load_manifest(out, verify=True)
     assert installed.quantized is True
     assert _digest(out) == _digest(work / "bundle-int8")
-    assert installed.scenes == fp32.scenes and installed.metrics == fp32.metrics
+    assert installed.scenes == fp32.scenes
 
     figures = json.loads((work / "accuracy.json").read_text())
     frames = len((pipeline_dataset / "labels" / "test.csv").read_text().splitlines()) - 1
     assert figures["bundle"]["frames"] == figures["compare"]["frames"] == frames
     assert (figures["bundle"]["bundle"]["quantized"], figures["compare"]["bundle"]["quantized"]) == (False, True)
     assert set(figures["deviation"]) == {"apr", "refined_1", "refined_2", "refined_3", "same_scene_fraction"}
+    # Each manifest carries its own bundle's figures (--record), the int8 one its int8 figures.
+    assert fp32.metrics["methods"] == figures["bundle"]["methods"] and "(float32," in fp32.metrics["source"]
+    assert installed.metrics["methods"] == figures["compare"]["methods"] and "(int8," in installed.metrics["source"]
     # The float32 bundle under onnxruntime scores what the run's torch evaluation measured.
+    torch_test = json.loads((work / "run" / "rpr_metrics.json").read_text())["test"]
     for method in ("apr", "refined_3"):
         onnx_mom = figures["bundle"]["methods"][method]["mean_of_medians"]
-        torch_mom = fp32.metrics["methods"][method]["mean_of_medians"]
+        torch_mom = torch_test[method]["mean_of_medians"]
         assert onnx_mom["position_m"] == pytest.approx(torch_mom["position_m"], abs=1e-3)
         assert onnx_mom["orientation_deg"] == pytest.approx(torch_mom["orientation_deg"], abs=1e-2)
 
