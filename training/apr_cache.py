@@ -57,7 +57,8 @@ def cache_key(apr_path: Path, split: Split, image: ImageConfig) -> str:
     return digest.hexdigest()
 
 
-def cached_apr_latents(run_dir: Path, split_name: str, split: Split, image: ImageConfig) -> dict[str, np.ndarray] | None:
+def cached_apr_latents(run_dir: Path, split_name: str, split: Split,
+                       image: ImageConfig) -> dict[str, np.ndarray] | None:
     """The cached latents of RUN_DIR/apr.pt over `split`, or None when absent or stale."""
     path = cache_path(run_dir, split_name)
     if not path.is_file():

@@ -7,8 +7,8 @@ estimate, and the paper's Table 3 variant, refinements from the training pose ne
 estimate (the database is the training labels the run was trained on, its subset included).
 Without rpr.pt only ``iterations=0`` (the APR alone) is possible. Where RUN_DIR/cache/ holds the
 frozen APR's outputs over the split (training.apr_cache, still valid for apr.pt) and the RPR uses
-the "shared" visual encoder, they stand in for running the APR on every image. Writes into RUN_DIR/eval/ (or
-`out`), atomically:
+the "shared" visual encoder, they stand in for running the APR on every image. Writes into
+RUN_DIR/eval/ (or `out`), atomically:
 
 - ``<split>_frames.csv``: one row per frame: image, scene, estimated scene, ground truth, and per
   method its pose and errors (a localization failure is an infinite error, never dropped);

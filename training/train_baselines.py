@@ -25,6 +25,7 @@ from torch import nn
 from larpose.fsio import atomic_write_json
 from models.baselines import ConcatPAERPR, ImageRPR
 from models.losses import CameraPoseLoss
+from training.apr_cache import apr_latents
 from training.checkpoint import load_checkpoint
 from training.datasets import FrameImages, epoch_batches, load_dataset
 from training.evaluate import evaluate_retrieval_rpr, headline, localize_frames, score
@@ -80,7 +81,9 @@ def _train_all(profile: Profile, data_dir: Path, run_dir: Path, subset: float | 
             if len(pairs) == 0:
                 raise ValueError(f"no CamNet pair passed the overlap rule ({pairs_file}): cannot train the baselines")
         if apr_estimates is None:
-            apr_estimates = localize_frames(apr, None, test_images, test_rows, 0, profile.eval_batch_size, desc="apr test")
+            cached = apr_latents(run_dir, "test", apr, data_dir, test, profile)  # written by the APR stage
+            apr_estimates = localize_frames(apr, None, test_images, test_rows, 0, profile.eval_batch_size,
+                                            desc="apr test", apr_outputs=cached)
         torch.manual_seed(profile.seed)
         loss = CameraPoseLoss(learnable=True, s_x=stage.s_x, s_q=stage.s_q)
         if name == "image_rpr":
