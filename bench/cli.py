@@ -10,23 +10,10 @@ import argparse
 import importlib.util
 from pathlib import Path
 
+from larpose.argtypes import integer_at_least, positive_float
 from larpose.errors import MissingExtraError
 
 DEFAULT_OUT = Path("reports/bench")
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -47,13 +34,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="float32 original of an int8 --bundle (such as the default one): for the precision "
                             "comparison and for eager PyTorch against the same float32 pipeline")
     bench.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"report folder (default: {DEFAULT_OUT})")
-    bench.add_argument("--repeats", type=_positive_int, default=None,
+    bench.add_argument("--repeats", type=integer_at_least(1), default=None,
                        help="timed runs per in-process case (default 100, --quick 20)")
-    bench.add_argument("--duration", type=_positive_float, default=None,
+    bench.add_argument("--duration", type=positive_float, default=None,
                        help="seconds per HTTP concurrency level (default 10, --quick 2)")
-    bench.add_argument("--max-requests", type=_positive_int, default=None,
+    bench.add_argument("--max-requests", type=integer_at_least(1), default=None,
                        help="requests per HTTP concurrency level at most (default 3000, --quick 300)")
-    bench.add_argument("--threads", type=_positive_int, default=None,
+    bench.add_argument("--threads", type=integer_at_least(1), default=None,
                        help="onnxruntime / torch intra-op threads (default: the service's, physical cores)")
     bench.add_argument("--quick", action="store_true", help="small counts: a check that runs in a minute or so")
     bench.set_defaults(handler=_bench)

@@ -10,14 +10,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
+from larpose.argtypes import integer_at_least
 from larpose.errors import MissingExtraError
-
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -30,11 +24,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     export.add_argument("--out", type=Path, required=True, help="bundle folder to write")
     export.add_argument("--quantize", choices=("int8",), default=None,
                         help="dynamic int8 quantization of the weights (onnxruntime.quantization)")
-    export.add_argument("--iterations", type=_positive, default=3,
+    export.add_argument("--iterations", type=integer_at_least(1), default=3,
                         help="default number of refinement iterations recorded in the manifest")
-    export.add_argument("--max-iterations", type=_positive, default=10,
+    export.add_argument("--max-iterations", type=integer_at_least(1), default=10,
                         help="most refinement iterations a request may ask for")
-    export.add_argument("--samples-per-scene", type=_positive, default=1,
+    export.add_argument("--samples-per-scene", type=integer_at_least(1), default=1,
                         help="test-split images copied into the bundle per scene")
     export.add_argument("--data", type=Path, default=None,
                         help="dataset the run was trained on (when unset: the folder its checkpoints record)")

@@ -12,23 +12,12 @@ import argparse
 import importlib.util
 from pathlib import Path
 
+from larpose.argtypes import integer_at_least
 from larpose.errors import MissingExtraError
 
 PROFILE_NAMES = ("smoke", "cpu", "paper")
 SELECTIONS = ("table1", "table2", "table3", "table4", "figure", "ablations", "runtime")
 """Mirrors training.reproduce.SELECTIONS (that module imports torch)."""
-
-
-def _count(minimum: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
-        return value
-    return parse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -40,11 +29,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     evaluate.add_argument("run_dir", type=Path, help="training run folder (apr.pt, pae.pt, rpr.pt)")
     evaluate.add_argument("--data", type=Path, required=True, help="dataset folder the run was trained on")
-    evaluate.add_argument("--iterations", type=_count(0), default=3, help="refinement iterations (0: APR alone)")
+    evaluate.add_argument("--iterations", type=integer_at_least(0), default=3,
+                          help="refinement iterations (0: APR alone)")
     evaluate.add_argument("--split", choices=("test", "train"), default="test", help="frames to localize")
     evaluate.add_argument("--out", type=Path, default=None, help="output folder (default RUN_DIR/eval)")
-    evaluate.add_argument("--threads", type=_count(1), default=None, help="torch CPU threads (default: torch's)")
-    evaluate.add_argument("--batch-size", type=_count(1), default=None,
+    evaluate.add_argument("--threads", type=integer_at_least(1), default=None,
+                          help="torch CPU threads (default: torch's)")
+    evaluate.add_argument("--batch-size", type=integer_at_least(1), default=None,
                           help="inference batch (default: the run's eval_batch_size)")
     evaluate.set_defaults(handler=_eval)
 
@@ -62,8 +53,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     reproduce.add_argument("--run", action="append", dest="runs", metavar="NAME", default=None,
                            help="only this experiment of the selection, e.g. frac30-s1 (repeatable)")
     reproduce.add_argument("--profile", choices=PROFILE_NAMES, default="cpu", help="training recipe")
-    reproduce.add_argument("--seeds", type=_count(1), default=1, help="seeds per Table 2 fraction")
-    reproduce.add_argument("--iterations", type=_count(1), default=3, help="refinement iterations evaluated")
+    reproduce.add_argument("--seeds", type=integer_at_least(1), default=1, help="seeds per Table 2 fraction")
+    reproduce.add_argument("--iterations", type=integer_at_least(1), default=3, help="refinement iterations evaluated")
     reproduce.add_argument("--bundle", type=Path, default=None,
                            help="exported bundle of OUT/runs/frac100-s0 for the ONNX figures "
                                 "(default: export one into OUT/bundle)")
