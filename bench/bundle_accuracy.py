@@ -14,6 +14,10 @@ With ``--compare``, the other bundle is measured the same way and the per-frame 
 the two bundles' estimates is reported. Prints a summary and writes JSON; asserts nothing.
 With ``--record``, each measured bundle's own figures replace the ``metrics`` of its manifest
 (``record_metrics``), so an int8 bundle reports what int8 measured, not its float32 parent's.
+With ``--baselines CACHE_DIR`` (needs the train extra), the baselines of ``training.retrieval``
+(chance in the bundle's estimated scene, retrieval top-1/top-k, the oracle nearest view; the
+training split as database, descriptors cached under CACHE_DIR) join the methods, so a manifest
+carries them beside its own figures.
 """
 
 from __future__ import annotations
@@ -67,7 +71,8 @@ def localize_split(localizer: Localizer, data_dir: Path, split: str, iterations:
 
 
 def evaluate_bundle(bundle_dir: str | Path, data_dir: str | Path, split: str = "test",
-                    iterations: int | None = None, threads: int = 1) -> dict[str, Any]:
+                    iterations: int | None = None, threads: int = 1,
+                    baselines_cache: Path | None = None) -> dict[str, Any]:
     """Figures of one bundle on one split (see the module docstring); "estimates" keeps the poses."""
     bundle_dir, data_dir = Path(bundle_dir), Path(data_dir)
     manifest = load_manifest(bundle_dir, verify=True)
@@ -79,6 +84,8 @@ def evaluate_bundle(bundle_dir: str | Path, data_dir: str | Path, split: str = "
     estimates, timings = localize_split(localizer, data_dir, split, iterations)
     labels = load_split(data_dir, split)
     truth = labels.scene_ids(scene_list)
+    if baselines_cache is not None:
+        estimates.update(_baselines(baselines_cache, data_dir, split, scene_list, estimates["scene"]))
     methods = {}
     for name, pose in estimates.items():
         if name == "scene":
@@ -95,6 +102,15 @@ def evaluate_bundle(bundle_dir: str | Path, data_dir: str | Path, split: str = "
         "latency_ms": {stage: asdict(StageStats.of(v)) for stage, v in timings.items()},
         "estimates": estimates,
     }
+
+
+def _baselines(cache_dir: Path, data_dir: Path, split: str, scene_list: SceneList,
+               scene_est: np.ndarray) -> dict[str, np.ndarray]:
+    from training.datasets import Split
+    from training.retrieval import baseline_poses
+
+    frames, train = (Split.of(load_split(data_dir, s), scene_list) for s in (split, "train"))
+    return baseline_poses(Path(cache_dir), data_dir, split, frames, train, scene_est)
 
 
 def record_metrics(bundle_dir: str | Path, figures: dict[str, Any]) -> Path:
@@ -153,11 +169,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="JSON file to write")
     parser.add_argument("--record", action="store_true",
                         help="write each bundle's own figures into its manifest's metrics")
+    parser.add_argument("--baselines", type=Path, default=None, metavar="CACHE_DIR",
+                        help="add chance, retrieval and oracle rows (descriptors cached in CACHE_DIR/cache)")
     args = parser.parse_args(argv)
 
-    runs = {"bundle": evaluate_bundle(args.bundle, args.data, args.split, args.iterations, args.threads)}
+    runs = {"bundle": evaluate_bundle(args.bundle, args.data, args.split, args.iterations, args.threads,
+                                      args.baselines)}
     if args.compare is not None:
-        runs["compare"] = evaluate_bundle(args.compare, args.data, args.split, args.iterations, args.threads)
+        runs["compare"] = evaluate_bundle(args.compare, args.data, args.split, args.iterations, args.threads,
+                                          args.baselines)
     result: dict[str, Any] = {k: {kk: vv for kk, vv in v.items() if kk != "estimates"} for k, v in runs.items()}
     print(_line(f"{args.bundle}", runs["bundle"]))
     if "compare" in runs:

@@ -157,6 +157,17 @@ def invert_relative_pose(t_rel: np.ndarray, q_rel: np.ndarray) -> tuple[np.ndarr
     return -np.asarray(t_rel), normalize_quat(quat_conjugate(np.asarray(q_rel)))
 
 
+def quat_mean(q: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Chordal L2 mean rotation (4,) of unit quaternions (N, 4), optionally weighted (N,): the
+    eigenvector of the largest eigenvalue of sum w q q^T (sign-blind, so q and -q agree)."""
+    q = normalize_quat(np.asarray(q, dtype=np.float64))
+    if q.ndim != 2 or len(q) == 0:
+        raise ValueError(f"q must have shape (N, 4) with N >= 1, got {q.shape}")
+    w = np.ones(len(q)) if weights is None else np.asarray(weights, dtype=np.float64)
+    _, vectors = np.linalg.eigh(np.einsum("n,ni,nj->ij", w, q, q))
+    return normalize_quat(vectors[:, -1])
+
+
 def position_error_m(t_est: np.ndarray, t_gt: np.ndarray) -> np.ndarray:
     """L2 distance (...,) in metres between camera centres (..., 3)."""
     return np.linalg.norm(np.asarray(t_est, dtype=np.float64) - np.asarray(t_gt, dtype=np.float64), axis=-1)

@@ -34,6 +34,9 @@ class MSTransformerConfig:
     - Attention is an explicit multi-head module on ``scaled_dot_product_attention`` (same maths as
       ``nn.MultiheadAttention``); no padding mask (all images of a batch share one size).
     - ``cpu`` preset: 2/2 layers per branch so training fits a 2-core machine; otherwise as ``paper``.
+    - ``rot_pool``: average-pool the orientation map by this factor before its projection (1 = as the
+      reference). The orientation encoder's cost grows with the square of its token count: at 128 px,
+      2 turns 256 stride-8 tokens into 64.
     """
 
     num_scenes: int
@@ -49,6 +52,7 @@ class MSTransformerConfig:
     feature_t: str = "reduction_4"
     feature_rot: str = "reduction_3"
     position_table_size: int = 50
+    rot_pool: int = 1
 
     @classmethod
     def paper(cls, num_scenes: int, **overrides) -> MSTransformerConfig:
@@ -64,11 +68,14 @@ class MSTransformerConfig:
 
 @dataclass
 class SceneLatents:
-    """Decoder outputs of every scene query. latent_*_all: (B, S, d); scene_logp: (B, S) log-probabilities."""
+    """Decoder outputs of every scene query. latent_*_all: (B, S, d); scene_logp: (B, S) log-probabilities;
+    memory: (B, N_t + N_rot, d) both branches' encoder outputs with their position embedding added
+    (the image tokens a "tokens" RPR attends to)."""
 
     latent_x_all: torch.Tensor
     latent_q_all: torch.Tensor
     scene_logp: torch.Tensor
+    memory: torch.Tensor
 
 
 @dataclass
@@ -99,8 +106,9 @@ class _Branch(nn.Module):
         xavier_init_(self.encoder)
         xavier_init_(self.decoder)
 
-    def forward(self, features_bchw: torch.Tensor, pos_embed: PositionEmbeddingLearned) -> torch.Tensor:
-        """(B, S, d) decoder outputs, one per scene query."""
+    def forward(self, features_bchw: torch.Tensor,
+                pos_embed: PositionEmbeddingLearned) -> tuple[torch.Tensor, torch.Tensor]:
+        """((B, S, d) decoder outputs, one per scene query; (B, h*w, d) encoder memory + position embedding)."""
         src_bdhw = self.input_proj(features_bchw)
         b, d, h, w = src_bdhw.shape
         src_bnd = src_bdhw.flatten(2).transpose(1, 2)
@@ -108,7 +116,7 @@ class _Branch(nn.Module):
         memory_bnd = self.encoder(src_bnd, pos_bnd)
         query_pos_bsd = self.query_embed.weight[None].expand(b, -1, -1)
         tgt_bsd = torch.zeros_like(query_pos_bsd)
-        return self.decoder(tgt_bsd, memory_bnd, pos_bnd, query_pos_bsd)
+        return self.decoder(tgt_bsd, memory_bnd, pos_bnd, query_pos_bsd), memory_bnd + pos_bnd
 
 
 class MSTransformer(nn.Module):
@@ -130,13 +138,24 @@ class MSTransformer(nn.Module):
         self.regressor_head_t = PoseRegressor(c.d_model, 3)
         self.regressor_head_rot = PoseRegressor(c.d_model, 4)
 
+    def feature_maps(self, img_b3hw: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The backbone maps the branches read, {name: (B, C, h, w)}, of normalised images."""
+        return self.backbone.forward_features(img_b3hw, (self.config.feature_t, self.config.feature_rot))
+
     def encode(self, img_b3hw: torch.Tensor) -> SceneLatents:
         """Every scene's latents and the scene log-probabilities of a batch of normalised images."""
-        maps = self.backbone.forward_features(img_b3hw, (self.config.feature_t, self.config.feature_rot))
-        latent_x_all = self.branch_t(maps[self.config.feature_t], self.position_embedding)
-        latent_q_all = self.branch_rot(maps[self.config.feature_rot], self.position_embedding)
+        return self.encode_maps(self.feature_maps(img_b3hw))
+
+    def encode_maps(self, maps: dict[str, torch.Tensor]) -> SceneLatents:
+        """encode() from precomputed backbone maps (a frozen backbone's cached features)."""
+        map_rot = maps[self.config.feature_rot]
+        if self.config.rot_pool > 1:
+            map_rot = nn.functional.avg_pool2d(map_rot, self.config.rot_pool)
+        latent_x_all, memory_t = self.branch_t(maps[self.config.feature_t], self.position_embedding)
+        latent_q_all, memory_rot = self.branch_rot(map_rot, self.position_embedding)
         scene_logit_bs = self.scene_embed(torch.cat([latent_x_all, latent_q_all], dim=-1))[..., 0]
-        return SceneLatents(latent_x_all, latent_q_all, torch.log_softmax(scene_logit_bs, dim=1))
+        return SceneLatents(latent_x_all, latent_q_all, torch.log_softmax(scene_logit_bs, dim=1),
+                            torch.cat([memory_t, memory_rot], dim=1))
 
     def forward_heads(self, latent_x: torch.Tensor, latent_q: torch.Tensor) -> torch.Tensor:
         """Pose (..., 7) from latents (..., d); q is the raw head output."""
@@ -148,7 +167,10 @@ class MSTransformer(nn.Module):
 
     def forward(self, img_b3hw: torch.Tensor, scene: torch.Tensor | None = None) -> APROutput:
         """Pose of the given scene's latents (training, ``scene`` (B,) int64) or of the most likely scene."""
-        latents = self.encode(img_b3hw)
+        return self.decode(self.encode(img_b3hw), scene)
+
+    def decode(self, latents: SceneLatents, scene: torch.Tensor | None = None) -> APROutput:
+        """forward() after encode(): select the given (or most likely) scene's latents, apply the heads."""
         if scene is None:
             scene = latents.scene_logp.argmax(dim=1)
         index = scene.to(torch.int64)[:, None, None].expand(-1, 1, latents.latent_x_all.shape[-1])

@@ -8,6 +8,11 @@ FROM the query camera TO the encoded pose: t_rel = t_pose - t_query (world frame
 R_rel = R_query^T R_pose, q_rel raw (not normalised).
 
 ``refine_step`` inverts that relative pose and applies it onto the encoded pose, giving the query pose.
+
+With ``visual_encoder="tokens"`` the six tokens also cross-attend, in every layer, to the query image's
+spatial tokens (the APR's encoder memory of both branches, ``SceneLatents.memory``): the PAE latents of a
+candidate pose meet image evidence the APR's scene latents summarise away. The memory is computed once per
+image with the APR and reused by every iteration.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import torch
 from torch import nn
 
 from models import pose_torch
-from models.layers import PoseRegressor, TransformerEncoder
+from models.layers import PoseRegressor, TransformerDecoder, TransformerEncoder
 from models.ms_transformer import MSTransformer, MSTransformerConfig
 from models.pose_autoencoder import PAEConfig, PoseAutoEncoder
 
@@ -30,7 +35,8 @@ class PAERPRConfig:
 
     - ``visual_encoder``: ``"paper"`` = the RPR owns an MS-Transformer initialised from the APR and fine-tuned
       jointly (the reference); ``"shared"`` = the frozen APR's own latents are used, so one image pass serves the
-      initial estimate and every refinement step (the RPR holds no visual encoder; latents come from outside).
+      initial estimate and every refinement step (the RPR holds no visual encoder; latents come from outside);
+      ``"tokens"`` = as "shared", and the tokens cross-attend to the APR's image tokens (``memory``) too.
     - ``norm_first=False``: post-norm, as the reference's stock ``nn.TransformerEncoderLayer``. (The paper's text
       says pre-norm; the code that produced its numbers is post-norm.)
     - ``num_layers``: the paper ablates 2/4/6/8 and picks 2.
@@ -48,13 +54,18 @@ class PAERPRConfig:
     num_layers: int = 2
     dim_feedforward: int = 2048
     dropout: float = 0.1
-    visual_encoder: Literal["shared", "paper"] = "shared"
+    visual_encoder: Literal["shared", "paper", "tokens"] = "shared"
     norm_first: bool = False
     token_type_embedding: bool = True
 
     def __post_init__(self) -> None:
-        if self.visual_encoder not in ("shared", "paper"):
-            raise ValueError(f"visual_encoder must be 'shared' or 'paper', got {self.visual_encoder!r}")
+        if self.visual_encoder not in ("shared", "paper", "tokens"):
+            raise ValueError(f"visual_encoder must be 'shared', 'paper' or 'tokens', got {self.visual_encoder!r}")
+
+    @property
+    def uses_memory(self) -> bool:
+        """Whether the RPR reads the APR's image tokens (``memory``) besides its scene latents."""
+        return self.visual_encoder == "tokens"
 
 
 class PAERPR(nn.Module):
@@ -72,9 +83,12 @@ class PAERPR(nn.Module):
             raise ValueError(f"PAE latents are {pae.config.d_model}-d, the RPR expects {config.d_model}")
         self.config = config
         c = config
-        self.encoder = TransformerEncoder(
-            c.d_model, c.nhead, c.num_layers, c.dim_feedforward, c.dropout, norm_first=c.norm_first, final_norm=True
-        )
+        if c.uses_memory:
+            self.encoder = TransformerDecoder(c.d_model, c.nhead, c.num_layers, c.dim_feedforward, c.dropout,
+                                              norm_first=c.norm_first)
+        else:
+            self.encoder = TransformerEncoder(c.d_model, c.nhead, c.num_layers, c.dim_feedforward, c.dropout,
+                                              norm_first=c.norm_first, final_norm=True)
         self.ln = nn.LayerNorm(c.d_model)
         self.rel_x_token = nn.Parameter(torch.zeros(1, c.d_model))
         self.rel_q_token = nn.Parameter(torch.zeros(1, c.d_model))
@@ -108,20 +122,30 @@ class PAERPR(nn.Module):
         return out.latent_x, out.latent_q
 
     def relative(
-        self, z_x_img: torch.Tensor, z_q_img: torch.Tensor, pose_b7: torch.Tensor, scene_b: torch.Tensor
+        self, z_x_img: torch.Tensor, z_q_img: torch.Tensor, pose_b7: torch.Tensor, scene_b: torch.Tensor,
+        memory: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Relative pose (B, 7) from the query camera to ``pose_b7``; q raw. scene_b: (B,) int64."""
+        """Relative pose (B, 7) from the query camera to ``pose_b7``; q raw. scene_b: (B,) int64;
+        memory: (B, N, d) the APR's image tokens ("tokens" mode only)."""
+        if (memory is not None) != self.config.uses_memory:
+            raise ValueError(f"visual_encoder={self.config.visual_encoder!r} "
+                             + ("needs the APR's memory tokens" if self.config.uses_memory else "takes no memory"))
         z_x_pae, z_q_pae = self.pae(pose_b7, scene_b)
         latents_b4d = torch.stack([z_x_img, z_q_img, z_x_pae, z_q_pae], dim=1)
         if self.token_type is not None:
             latents_b4d = latents_b4d + self.token_type
         b = latents_b4d.shape[0]
         tokens_b2d = torch.cat([self.rel_x_token, self.rel_q_token], dim=0)[None].expand(b, -1, -1)
-        out_b6d = self.ln(self.encoder(torch.cat([tokens_b2d, latents_b4d], dim=1)))
+        tokens_b6d = torch.cat([tokens_b2d, latents_b4d], dim=1)
+        if memory is None:
+            out_b6d = self.ln(self.encoder(tokens_b6d))
+        else:
+            out_b6d = self.ln(self.encoder(tokens_b6d, memory, None, None))
         return torch.cat([self.rel_regressor_x(out_b6d[:, 0]), self.rel_regressor_q(out_b6d[:, 1])], dim=-1)
 
     def refine_step_with_relative(
-        self, z_x_img: torch.Tensor, z_q_img: torch.Tensor, pose_b7: torch.Tensor, scene_b: torch.Tensor
+        self, z_x_img: torch.Tensor, z_q_img: torch.Tensor, pose_b7: torch.Tensor, scene_b: torch.Tensor,
+        memory: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(refined pose (B, 7) with unit q, w >= 0; raw relative pose (B, 7) query -> input pose).
 
@@ -129,16 +153,17 @@ class PAERPR(nn.Module):
         """
         t_b3, q_b4 = pose_torch.split_pose(pose_b7)
         pose_b7 = pose_torch.join_pose(t_b3, pose_torch.normalize_quat(q_b4))
-        rel_b7 = self.relative(z_x_img, z_q_img, pose_b7, scene_b)
+        rel_b7 = self.relative(z_x_img, z_q_img, pose_b7, scene_b, memory)
         t_inv, q_inv = pose_torch.invert_relative_pose(*pose_torch.split_pose(rel_b7))
         t_new, q_new = pose_torch.apply_relative_pose(*pose_torch.split_pose(pose_b7), t_inv, q_inv)
         return pose_torch.join_pose(t_new, q_new), rel_b7
 
     def refine_step(
-        self, z_x_img: torch.Tensor, z_q_img: torch.Tensor, pose_b7: torch.Tensor, scene_b: torch.Tensor
+        self, z_x_img: torch.Tensor, z_q_img: torch.Tensor, pose_b7: torch.Tensor, scene_b: torch.Tensor,
+        memory: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """One refinement: the query pose (B, 7), unit q w >= 0, from the image latents and a pose estimate."""
-        return self.refine_step_with_relative(z_x_img, z_q_img, pose_b7, scene_b)[0]
+        return self.refine_step_with_relative(z_x_img, z_q_img, pose_b7, scene_b, memory)[0]
 
     def forward(
         self,
@@ -147,11 +172,13 @@ class PAERPR(nn.Module):
         *,
         img_b3hw: torch.Tensor | None = None,
         latents: tuple[torch.Tensor, torch.Tensor] | None = None,
+        memory: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Training forward: relative pose (B, 7) query -> ``pose_b7`` from the query image ("paper" mode,
-        ``img_b3hw``) or from given image latents (``latents=(z_x_img, z_q_img)``, either mode)."""
+        ``img_b3hw``) or from given image latents (``latents=(z_x_img, z_q_img)``, and ``memory`` in
+        "tokens" mode)."""
         if (img_b3hw is None) == (latents is None):
             raise ValueError("give exactly one of img_b3hw or latents")
         if latents is None:
             latents = self.encode_image(img_b3hw, scene_b)
-        return self.relative(latents[0], latents[1], pose_b7, scene_b)
+        return self.relative(latents[0], latents[1], pose_b7, scene_b, memory)

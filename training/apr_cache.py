@@ -1,7 +1,8 @@
 """Cached outputs of a frozen APR over a split (test transform), shared by the stages after it.
 
 RUN_DIR/cache/apr_latents_<split>.pt holds, per frame: the argmax-scene pose estimate and scene,
-that scene's latents, and the ground-truth scene's latents. The key (sha256 of RUN_DIR/apr.pt, the
+that scene's latents, the ground-truth scene's latents and, when a "tokens" RPR needs them, the
+image tokens (``SceneLatents.memory``, float16). The key (sha256 of RUN_DIR/apr.pt, the
 frame list, the input size) decides whether a cache is still valid.
 """
 
@@ -23,16 +24,18 @@ from training.profiles import Profile
 from training.transforms import ImageConfig
 
 LATENT_KEYS = ("pose_pred", "scene_pred", "z_x_pred", "z_q_pred", "z_x_gt", "z_q_gt")
+MEMORY_KEY = "memory"
 
 
 @torch.no_grad()
 def compute_apr_latents(apr: MSTransformer, images: FrameImages, split: Split, batch_size: int,
-                        desc: str = "apr latents") -> dict[str, np.ndarray]:
+                        desc: str = "apr latents", with_memory: bool = False) -> dict[str, np.ndarray]:
     """The frozen APR over every frame of `split` (test transform):
     pose_pred (N, 7) raw pose of the argmax scene, scene_pred (N,) int64, z_*_pred (N, d) that
-    scene's latents, z_*_gt (N, d) the ground-truth scene's latents (float32)."""
+    scene's latents, z_*_gt (N, d) the ground-truth scene's latents (float32); with_memory: also
+    memory (N, M, d) float16, the image tokens."""
     apr.eval()
-    chunks: dict[str, list[np.ndarray]] = {k: [] for k in LATENT_KEYS}
+    chunks: dict[str, list[np.ndarray]] = {k: [] for k in LATENT_KEYS + ((MEMORY_KEY,) if with_memory else ())}
     gt = torch.from_numpy(split.scene_ids)
     for rows in tqdm(inference_batches(len(split), batch_size), desc=desc, unit="batch", leave=False):
         latents = apr.encode(images.test_batch(rows))
@@ -46,6 +49,8 @@ def compute_apr_latents(apr: MSTransformer, images: FrameImages, split: Split, b
             if suffix == "pred":
                 chunks["pose_pred"].append(apr.forward_heads(z_x, z_q).numpy())
         chunks["scene_pred"].append(pred.numpy())
+        if with_memory:
+            chunks[MEMORY_KEY].append(latents.memory.to(torch.float16).numpy())
     return {k: np.concatenate(v) for k, v in chunks.items()}
 
 
@@ -57,27 +62,30 @@ def cache_key(apr_path: Path, split: Split, image: ImageConfig) -> str:
     return digest.hexdigest()
 
 
-def cached_apr_latents(run_dir: Path, split_name: str, split: Split,
-                       image: ImageConfig) -> dict[str, np.ndarray] | None:
-    """The cached latents of RUN_DIR/apr.pt over `split`, or None when absent or stale."""
+def cached_apr_latents(run_dir: Path, split_name: str, split: Split, image: ImageConfig,
+                       with_memory: bool = False) -> dict[str, np.ndarray] | None:
+    """The cached latents of RUN_DIR/apr.pt over `split` (and the memory, where present or
+    `with_memory`), or None when absent, stale or without a memory asked for."""
     path = cache_path(run_dir, split_name)
     if not path.is_file():
         return None
     cached = torch.load(path, map_location="cpu", weights_only=True)
-    if cached.get("key") != cache_key(run_dir / "apr.pt", split, image):
+    if cached.get("key") != cache_key(run_dir / "apr.pt", split, image) or (with_memory and MEMORY_KEY not in cached):
         return None
-    return {k: cached[k].numpy() for k in LATENT_KEYS}
+    return {k: cached[k].numpy() for k in LATENT_KEYS + (MEMORY_KEY,) if k in cached}
 
 
 def apr_latents(run_dir: Path, split_name: str, apr: MSTransformer, data_dir: Path, split: Split,
-                profile: Profile) -> dict[str, np.ndarray]:
+                profile: Profile, with_memory: bool = False) -> dict[str, np.ndarray]:
     """compute_apr_latents, cached in RUN_DIR/cache/apr_latents_<split>.pt (keyed by the APR
-    checkpoint's sha256, the frames and the input size; recomputed when any differs)."""
-    cached = cached_apr_latents(run_dir, split_name, split, profile.image)
+    checkpoint's sha256, the frames and the input size; recomputed when any differs, or without
+    the memory `with_memory` asks for)."""
+    cached = cached_apr_latents(run_dir, split_name, split, profile.image, with_memory)
     if cached is not None:
         return cached
     images = FrameImages(data_dir, split.labels, profile.image)
-    latents = compute_apr_latents(apr, images, split, profile.eval_batch_size, desc=f"apr latents ({split_name})")
+    latents = compute_apr_latents(apr, images, split, profile.eval_batch_size, desc=f"apr latents ({split_name})",
+                                  with_memory=with_memory)
     write_apr_latents(run_dir, split_name, split, profile, latents)
     return latents
 

@@ -26,7 +26,7 @@ REQUIRED_KEYS = (
     "kind", "model_config", "state_dict", "optimizer", "epoch", "step", "scenes", "dataset",
     "train_config", "versions", "metrics",
 )
-_DATASET_FILES = ("scenes.json", "intrinsics.json", "labels/train.csv", "labels/test.csv")
+_DATASET_FILES = ("scenes.json", "intrinsics.json", "labels/train.csv", "labels/val.csv", "labels/test.csv")
 
 
 def versions() -> dict[str, str]:

@@ -37,13 +37,16 @@ class Split:
         return len(self.labels)
 
 
-def load_dataset(data_dir: str | Path, subset: float | None = None, seed: int = 0) -> tuple[SceneList, Split, Split]:
-    """(scene list, train split, test split); `subset` keeps that fraction of each scene's train frames."""
+def load_dataset(data_dir: str | Path, subset: float | None = None, seed: int = 0,
+                 with_val: bool = False) -> tuple[Split, ...]:
+    """(scene list, train split, test split), or (scene list, train, val, test) with `with_val`
+    (val is empty for a dataset without one); `subset` keeps that fraction of each scene's train frames."""
     scene_list = SceneList.for_dataset(data_dir)
     train = load_split(data_dir, "train")
     if subset is not None:
         train = sample_subset(train, subset, seed)
-    return scene_list, Split.of(train, scene_list), Split.of(load_split(data_dir, "test"), scene_list)
+    held_out = ("val", "test") if with_val else ("test",)
+    return (scene_list, Split.of(train, scene_list), *(Split.of(load_split(data_dir, s), scene_list) for s in held_out))
 
 
 def sample_seed(seed: int, epoch: int, row: int) -> int:

@@ -25,6 +25,7 @@ from models import pose_torch
 from models.ms_transformer import MSTransformer
 from models.pae_rpr import PAERPR
 from models.pose_autoencoder import PoseAutoEncoder
+from training.apr_cache import MEMORY_KEY
 from training.datasets import FrameImages, Split, inference_batches
 
 
@@ -33,26 +34,30 @@ def _unit_pose(pose_b7: torch.Tensor) -> torch.Tensor:
     return pose_torch.join_pose(t, pose_torch.normalize_quat(q))
 
 
-@torch.no_grad()
-def query_latents(apr: MSTransformer, rpr: PAERPR, img_b3hw: torch.Tensor,
-                  scene_b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The refiner's image latents (z_x (B, d), z_q (B, d)) of the query in scene_b: the APR's own
-    ("shared") or the RPR's fine-tuned MS-Transformer's ("paper")."""
-    if rpr.config.visual_encoder == "shared":
-        out = apr(img_b3hw, scene_b)
-        return out.latent_x, out.latent_q
-    return rpr.encode_image(img_b3hw, scene_b)
+Evidence = tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]
+"""What the refiner reads of a query image: z_x (B, d), z_q (B, d), memory (B, M, d) or None."""
 
 
 @torch.no_grad()
-def refine_iterations(rpr: PAERPR, latents: tuple[torch.Tensor, torch.Tensor], start_b7: torch.Tensor,
+def query_latents(apr: MSTransformer, rpr: PAERPR, img_b3hw: torch.Tensor, scene_b: torch.Tensor) -> Evidence:
+    """The refiner's image evidence of the query in scene_b: the APR's own latents ("shared"; and
+    its image tokens, "tokens") or the RPR's fine-tuned MS-Transformer's latents ("paper")."""
+    if rpr.config.visual_encoder == "paper":
+        return (*rpr.encode_image(img_b3hw, scene_b), None)
+    latents = apr.encode(img_b3hw)
+    out = apr.decode(latents, scene_b)
+    return out.latent_x, out.latent_q, latents.memory if rpr.config.uses_memory else None
+
+
+@torch.no_grad()
+def refine_iterations(rpr: PAERPR, evidence: Evidence, start_b7: torch.Tensor,
                       scene_b: torch.Tensor, iterations: int) -> list[torch.Tensor]:
     """[pose after 1, ..., after `iterations` refine_steps from start_b7], each (B, 7) unit q
     (refine_step normalises the q it is given)."""
     pose = start_b7
     poses = []
     for _ in range(iterations):
-        pose = rpr.refine_step(latents[0], latents[1], pose, scene_b)
+        pose = rpr.refine_step(evidence[0], evidence[1], pose, scene_b, evidence[2])
         poses.append(pose)
     return poses
 
@@ -82,9 +87,14 @@ NON_POSE_KEYS = ("scene", NEAREST_ROW)
 
 
 def uses_cached_apr(rpr: PAERPR | None, apr_outputs: dict[str, np.ndarray] | None) -> bool:
-    """Whether localize_frames can take the APR's part from `apr_outputs` alone: with no RPR or a
-    "shared" one, the APR's estimate, scene and that scene's latents are all the refinement needs."""
-    return apr_outputs is not None and (rpr is None or rpr.config.visual_encoder == "shared")
+    """Whether localize_frames can take the APR's part from `apr_outputs` alone: with no RPR or one
+    reading the APR ("shared", "tokens" with the memory cached), the APR's estimate, scene, that
+    scene's latents (and image tokens) are all the refinement needs."""
+    if apr_outputs is None or rpr is None:
+        return apr_outputs is not None
+    if rpr.config.uses_memory:
+        return MEMORY_KEY in apr_outputs
+    return rpr.config.visual_encoder == "shared"
 
 
 def _cached_batch(rpr: PAERPR | None, apr_outputs: dict[str, np.ndarray], rows: np.ndarray, iterations: int):
@@ -93,7 +103,8 @@ def _cached_batch(rpr: PAERPR | None, apr_outputs: dict[str, np.ndarray], rows: 
     pose = _unit_pose(torch.from_numpy(apr_outputs["pose_pred"][rows]))
     if rpr is None or iterations == 0:
         return [pose], scene, None
-    latents = (torch.from_numpy(apr_outputs["z_x_pred"][rows]), torch.from_numpy(apr_outputs["z_q_pred"][rows]))
+    memory = torch.from_numpy(apr_outputs[MEMORY_KEY][rows]).float() if rpr.config.uses_memory else None
+    latents = (torch.from_numpy(apr_outputs["z_x_pred"][rows]), torch.from_numpy(apr_outputs["z_q_pred"][rows]), memory)
     return [pose] + refine_iterations(rpr, latents, pose, scene, iterations), scene, latents
 
 

@@ -5,7 +5,9 @@ built on these very apr.pt and pae.pt) and runs ``training.evaluate.localize_fra
 split (test transform, ground-truth scene hidden): the APR alone, 1..N refinements from the APR
 estimate, and the paper's Table 3 variant, refinements from the training pose nearest the APR
 estimate (the database is the training labels the run was trained on, its subset included).
-Without rpr.pt only ``iterations=0`` (the APR alone) is possible. Where RUN_DIR/cache/ holds the
+Without rpr.pt only ``iterations=0`` (the APR alone) is possible. Beside them come the baselines
+of training.retrieval (chance, retrieval top-1 and top-k, the oracle nearest view), and every
+headline also as a ratio to chance. Where RUN_DIR/cache/ holds the
 frozen APR's outputs over the split (training.apr_cache, still valid for apr.pt) and the RPR uses
 the "shared" visual encoder, they stand in for running the APR on every image. Writes into
 RUN_DIR/eval/ (or `out`), atomically:
@@ -32,7 +34,7 @@ from typing import Literal
 import numpy as np
 
 from larpose.data.scene_list import SceneList
-from larpose.errors import CheckpointError
+from larpose.errors import CheckpointError, DatasetFormatError
 from larpose.fsio import atomic_write_json, atomic_write_text
 from larpose.metrics import pose_errors
 from models.ms_transformer import MSTransformer
@@ -42,16 +44,33 @@ from training.datasets import FrameImages, Split, load_dataset
 from training.apr_cache import cached_apr_latents
 from training.evaluate import NEAREST_ROW, NON_POSE_KEYS, headline, localize_frames, score, uses_cached_apr
 from training.loop import file_sha256, parent_record, torch_threads
+from training.retrieval import baseline_poses
 from training.train_apr import load_apr
 from training.train_rpr import load_rpr
 from training.transforms import ColorJitterConfig, ImageConfig
 
 log = logging.getLogger(__name__)
 
-SplitName = Literal["train", "test"]
+SplitName = Literal["train", "val", "test"]
 POSE_COLUMNS = ("t1", "t2", "t3", "q1", "q2", "q3", "q4")
 """Pose columns as in the label CSVs: camera centre in world (m), camera-to-world q, w first."""
 POSITION_SUFFIX, ORIENTATION_SUFFIX = "position_error_m", "orientation_error_deg"
+
+
+def ratio_to_chance(lines: dict[str, tuple[float, float]]) -> dict[str, dict[str, float]]:
+    """{method: {"position", "orientation"}}: each headline divided by the chance baseline's."""
+    chance_pos, chance_rot = lines["chance"]
+    return {k: {"position": p / chance_pos, "orientation": r / chance_rot} for k, (p, r) in lines.items()}
+
+
+def format_headline(lines: dict[str, tuple[float, float]], title: str) -> str:
+    """A text table: method, position m, orientation deg, and both as ratios to chance."""
+    ratios = ratio_to_chance(lines)
+    rows = [title, f"{'method':<22}{'position m':>12}{'orient. deg':>13}{'x chance':>10}{'x chance':>10}"]
+    for name, (pos, rot) in lines.items():
+        rows.append(f"{name:<22}{pos:>12.3f}{rot:>13.2f}{ratios[name]['position']:>10.2f}"
+                    f"{ratios[name]['orientation']:>10.2f}")
+    return "\n".join(rows)
 
 
 def frames_csv_name(split: str) -> str:
@@ -145,32 +164,37 @@ def main(run_dir: str | Path, data_dir: str | Path, *, iterations: int = 3, spli
     """Evaluate RUN_DIR on `split` of DIR; returns the summary JSON's path."""
     if iterations < 0:
         raise ValueError(f"iterations must be >= 0, got {iterations}")
-    if split not in ("train", "test"):
-        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+    if split not in ("train", "val", "test"):
+        raise ValueError(f"split must be 'train', 'val' or 'test', got {split!r}")
     run_dir, data_dir = Path(run_dir), Path(data_dir)
     out_dir = Path(out) if out is not None else run_dir / "eval"
     start = time.perf_counter()
     scene_list = SceneList.for_dataset(data_dir)
     run = load_run(run_dir, data_dir, scene_list, with_rpr=iterations > 0)
-    _, train, test = load_dataset(data_dir, run.subset, run.seed)
-    frames = test if split == "test" else train
-    apr_outputs = cached_apr_latents(run_dir, split, frames, run.image)
+    splits = dict(zip(("train", "val", "test"), load_dataset(data_dir, run.subset, run.seed, with_val=True)[1:]))
+    train, frames = splits["train"], splits[split]
+    if len(frames) == 0:
+        raise DatasetFormatError(data_dir / "labels" / f"{split}.csv", "holds no frames")
+    apr_outputs = cached_apr_latents(run_dir, split, frames, run.image,
+                                     with_memory=run.rpr is not None and run.rpr.config.uses_memory)
     with torch_threads(threads) if threads is not None else contextlib.nullcontext():
         estimates = localize_frames(run.apr, run.rpr, FrameImages(data_dir, frames.labels, run.image),
                                     np.arange(len(frames)), iterations, batch_size or run.batch_size,
                                     desc=f"eval {split}", nearest_db=train, apr_outputs=apr_outputs)
+        estimates.update(baseline_poses(run_dir, data_dir, split, frames, train, estimates["scene"]))
     metrics = score(estimates, frames, scene_list)
+    lines = headline(metrics)
     header, rows = frames_table(estimates, frames, scene_list, database=train)
     csv_path = write_frames_csv(out_dir / frames_csv_name(split), header, rows)
-    for name, (pos, rot) in headline(metrics).items():
-        log.info("eval %s, %s: mean of medians %.3f m, %.2f deg", split, name, pos, rot)
+    print(format_headline(lines, f"{split} split of {data_dir}: mean over scenes of per-scene medians"))
     summary = {
         "run_dir": str(run_dir.resolve()),
         "split": split,
         "frames": len(frames),
         "iterations": iterations,
         "methods": metrics,
-        "headline": {k: {"position_m": p, "orientation_deg": r} for k, (p, r) in headline(metrics).items()},
+        "headline": {k: {"position_m": p, "orientation_deg": r} for k, (p, r) in lines.items()},
+        "ratio_to_chance": ratio_to_chance(lines),
         "scene_accuracy": float(np.mean(estimates["scene"] == frames.scene_ids)) if len(frames) else float("nan"),
         "nearest_database": {"split": "train", "frames": len(train), "subset": run.subset, "seed": run.seed},
         "frames_csv": csv_path.name,

@@ -31,7 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--data", type=Path, required=True, help="dataset folder the run was trained on")
     evaluate.add_argument("--iterations", type=integer_at_least(0), default=3,
                           help="refinement iterations (0: APR alone)")
-    evaluate.add_argument("--split", choices=("test", "train"), default="test", help="frames to localize")
+    evaluate.add_argument("--split", choices=("test", "val", "train"), default="test", help="frames to localize")
     evaluate.add_argument("--out", type=Path, default=None, help="output folder (default RUN_DIR/eval)")
     evaluate.add_argument("--threads", type=integer_at_least(1), default=None,
                           help="torch CPU threads (default: torch's)")

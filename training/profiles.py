@@ -6,8 +6,8 @@ every checkpoint as ``train_config``.
 
 - ``smoke``: tiny inputs and a handful of steps; trains every stage on a tiny dataset in about a
   minute (the tests use it).
-- ``cpu``: sized so apr + pae + rpr train on the default rendered benchmark (7 scenes x 4 train
-  sequences x 250 frames at 320x240) within an hour on two cores (timings in the training report).
+- ``cpu``: sized so apr + pae + rpr train on the default rendered benchmark (7 scenes x 32 training
+  walks, 7,168 frames at 320x240) within 90 minutes on two cores (timings in the training report).
 - ``paper``: the paper's recipe (224 crop from 256, 6/6 layers, batch 8, Adam 1e-4 eps 1e-10
   wd 1e-4, StepLR 10/0.1, 30 epochs; RPR 2 layers on CamNet pairs, its own fine-tuned MS-Transformer).
 """
@@ -44,21 +44,34 @@ class OptimConfig:
 @dataclass(frozen=True)
 class APRStage:
     """MS-Transformer training: CameraPoseLoss(s_x, s_q) + scene_loss_weight * scene NLL; the GT
-    scene selects the latents that are decoded."""
+    scene selects the latents that are decoded.
+
+    backbone: "finetune" trains the Lite0 with the rest (the reference); "frozen" keeps its ImageNet
+    weights and trains on its cached maps of `feature_views` augmented versions of every training
+    frame (training.feature_cache). rot_pool: MSTransformerConfig.rot_pool."""
 
     optim: OptimConfig = OptimConfig()
     layers: int = 6  # encoder and decoder layers of both branches
     dropout: float = 0.1
     pretrained_backbone: bool = True
+    backbone: Literal["finetune", "frozen"] = "finetune"
+    feature_views: int = 4
+    rot_pool: int = 1
     s_x: float = 0.0
     s_q: float = -3.0
     scene_loss_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.backbone not in ("finetune", "frozen"):
+            raise ValueError(f"backbone must be 'finetune' or 'frozen', got {self.backbone!r}")
+        if self.feature_views < 1 or self.rot_pool < 1:
+            raise ValueError("feature_views and rot_pool must be at least 1")
 
     def model_config(self, num_scenes: int) -> MSTransformerConfig:
         n = self.layers
         return MSTransformerConfig.paper(
             num_scenes, enc_layers_t=n, dec_layers_t=n, enc_layers_rot=n, dec_layers_rot=n,
-            dropout=self.dropout, pretrained_backbone=self.pretrained_backbone,
+            dropout=self.dropout, pretrained_backbone=self.pretrained_backbone, rot_pool=self.rot_pool,
         )
 
 
@@ -179,10 +192,12 @@ PAPER = Profile(
 CPU = Profile(
     name="cpu",
     image=ImageConfig(resize=144, crop=128),
-    # Measured on a shared 2-core machine (1 thread, CPU time): 1.49 s per APR step of 16 at 128 px; under load
-    # from other processes 2.2 s per step with 1 thread but 18 s with 2 (OpenMP threads spin-waiting on
-    # oversubscribed cores), hence one thread. 4 epochs of 438 steps ~ 45-65 min, then PAE, RPR and evaluations.
-    apr=APRStage(optim=OptimConfig(batch_size=16, epochs=4, lr=2e-4, lr_step_epochs=3), layers=2),
+    # One thread: two OpenMP threads spin-wait on these oversubscribed cores (18 s a step against 2.2 s).
+    # A fine-tuned backbone cost 1.49 s per step of 16 at 128 px (0.79 s of it the orientation branch over 256
+    # tokens), so 4 epochs took an hour. Frozen ImageNet Lite0 maps, cached for 4 augmented views of every
+    # frame, and the orientation map pooled to 64 tokens buy about 5x the epochs in the same time.
+    apr=APRStage(optim=OptimConfig(batch_size=16, epochs=12, lr=2e-4, lr_step_epochs=9), layers=2,
+                 backbone="frozen", feature_views=4, rot_pool=2),
     pae=PAEStage(optim=OptimConfig(batch_size=64, epochs=40, lr=1e-3, lr_step_epochs=30)),
     # RPR on cached latents: 91 ms per step of 64 with one thread, 6 x 400 steps ~ 3.6 min; CamNet pairs of the
     # 7000 frames (198k pairs) ~ 1.6 min; its test pass (APR + refinement) ~ 2-4 min.
@@ -207,7 +222,7 @@ SMOKE = Profile(
     name="smoke",
     image=ImageConfig(resize=64, crop=56),
     apr=APRStage(optim=OptimConfig(batch_size=4, epochs=3, lr=3e-4, lr_step_epochs=10, max_steps_per_epoch=6),
-                 layers=1, dropout=0.0),
+                 layers=1, dropout=0.0, backbone="frozen", feature_views=2, rot_pool=2),
     pae=PAEStage(optim=OptimConfig(batch_size=16, epochs=30, lr=3e-3, lr_step_epochs=100)),
     rpr=RPRStage(
         optim=OptimConfig(batch_size=16, epochs=3, lr=3e-4, lr_step_epochs=10, max_steps_per_epoch=8),

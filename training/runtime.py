@@ -93,10 +93,11 @@ def torch_latency(run_dir: Path, data_dir: Path, profile: Profile, repeats: int,
     image = FrameImages(data_dir, test.labels, profile.image).test_batch(np.array([0]))
     with torch_threads(profile.num_threads):
         out = apr(image)
-        latents = query_latents(apr, rpr, image, out.scene)
+        z_x, z_q, memory = query_latents(apr, rpr, image, out.scene)
         pose = out.pose
         figures = {"apr": timing_stats_ms(lambda: apr(image), repeats, warmup),
-                   "refine_step": timing_stats_ms(lambda: rpr.refine_step(*latents, pose, out.scene), repeats, warmup)}
+                   "refine_step": timing_stats_ms(lambda: rpr.refine_step(z_x, z_q, pose, out.scene, memory),
+                                                  repeats, warmup)}
         if rpr.config.visual_encoder == "paper":
             figures["image_latents"] = timing_stats_ms(lambda: rpr.encode_image(image, out.scene), repeats, warmup)
     return {"threads": profile.num_threads, "input": [1, 3, profile.image.crop, profile.image.crop],

@@ -22,7 +22,8 @@ from training.apr_cache import compute_apr_latents, write_apr_latents
 from training.checkpoint import load_checkpoint
 from training.datasets import FrameImages, epoch_batches, load_dataset
 from training.evaluate import headline, score
-from training.loop import finish_stage, run_epochs, run_stage, stage_header, train_config
+from training.feature_cache import backbone_features, batch_maps, epoch_views
+from training.loop import finish_stage, frozen, run_epochs, run_stage, stage_header, train_config
 from training.profiles import Profile
 
 log = logging.getLogger(__name__)
@@ -54,12 +55,23 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     images = FrameImages(data_dir, train.labels, profile.image, profile.seed)
     poses = torch.from_numpy(train.poses)
     scenes = torch.from_numpy(train.scene_ids)
+    if stage.backbone == "frozen":
+        frozen(model.backbone)
+        maps = backbone_features(run_dir, model, images, stage.feature_views, profile.eval_batch_size)
 
-    def batches(epoch: int) -> list[np.ndarray]:
-        return epoch_batches(len(train), stage.optim.batch_size, profile.seed, epoch, stage.optim.max_steps_per_epoch)
+    def batches(epoch: int) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        rows = epoch_batches(len(train), stage.optim.batch_size, profile.seed, epoch, stage.optim.max_steps_per_epoch)
+        views = epoch_views(profile.seed, epoch, len(train), stage.feature_views) if stage.backbone == "frozen" else None
+        return [(r, views) for r in rows]
 
-    def step(rows: np.ndarray, epoch: int) -> dict[str, torch.Tensor]:
-        out = model(images.train_batch(rows, epoch), scenes[rows])
+    def forward(rows: np.ndarray, views: np.ndarray | None, epoch: int):
+        if views is None:
+            return model(images.train_batch(rows, epoch), scenes[rows])
+        return model.decode(model.encode_maps(batch_maps(maps, views, rows)), scenes[rows])
+
+    def step(batch: tuple[np.ndarray, np.ndarray | None], epoch: int) -> dict[str, torch.Tensor]:
+        rows, views = batch
+        out = forward(rows, views, epoch)
         pose_loss, l_x, l_q = loss(out.pose, poses[rows])
         nll = scene_nll_loss(out.scene_logp, scenes[rows])
         return {"loss": pose_loss + stage.scene_loss_weight * nll, "pose_loss": pose_loss, "l_x": l_x, "l_q": l_q,

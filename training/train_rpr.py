@@ -8,6 +8,7 @@ CameraPoseLoss(s_x, s_q).
   latents of the training images (test transform; the ground-truth scene's, as the reference selects
   with the GT scene in training) and the RPR transformer (+ the PAE if ``finetune_pae``) trains on
   them: no image is decoded during training.
+- ``visual_encoder="tokens"``: as "shared", with the cached image tokens of the training images too.
 - ``visual_encoder="paper"``: the RPR owns a copy of the APR, fine-tuned jointly on augmented images.
 
 Evaluated with ``training.evaluate.localize_frames``: the APR alone, then 1..eval_iterations
@@ -44,7 +45,7 @@ from training.pairs import (
 )
 from training.profiles import PerturbationConfig, Profile
 from training.train_apr import load_apr
-from training.apr_cache import apr_latents
+from training.apr_cache import MEMORY_KEY, apr_latents
 from training.train_pae import load_pae
 
 log = logging.getLogger(__name__)
@@ -96,7 +97,9 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     scene_list, train, test = load_dataset(data_dir, subset, profile.seed)
     parents = parent_record(run_dir, "apr", "pae", data_dir=data_dir, scene_list=scene_list)
     apr = frozen(load_apr(run_dir / "apr.pt"))
-    latents = {k: torch.from_numpy(v) for k, v in apr_latents(run_dir, "train", apr, data_dir, train, profile).items()}
+    tokens = stage.model.uses_memory
+    latents = {k: torch.from_numpy(v)
+               for k, v in apr_latents(run_dir, "train", apr, data_dir, train, profile, with_memory=tokens).items()}
 
     camnet = None
     pairs_file = None
@@ -142,9 +145,10 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     def step(batch: Pairs, epoch: int) -> dict[str, torch.Tensor]:
         pose_b = torch.from_numpy(batch.pose_b).float()
         scene = torch.from_numpy(batch.scene_id)
-        if stage.model.visual_encoder == "shared":
+        if stage.model.visual_encoder != "paper":
             a = torch.from_numpy(batch.index_a)
-            rel = rpr(pose_b, scene, latents=(latents["z_x_gt"][a], latents["z_q_gt"][a]))
+            memory = latents[MEMORY_KEY][a].float() if tokens else None
+            rel = rpr(pose_b, scene, latents=(latents["z_x_gt"][a], latents["z_q_gt"][a]), memory=memory)
         else:
             rel = rpr(pose_b, scene, img_b3hw=images.train_batch(batch.index_a, epoch))
         total, l_x, l_q = loss(rel, torch.from_numpy(batch.rel).float())
@@ -170,8 +174,8 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
         step=step,
     )
     test_images = FrameImages(data_dir, test.labels, profile.image)
-    shared = stage.model.visual_encoder == "shared"
-    test_latents = apr_latents(run_dir, "test", apr, data_dir, test, profile) if shared else None
+    reads_apr = stage.model.visual_encoder != "paper"
+    test_latents = apr_latents(run_dir, "test", apr, data_dir, test, profile, with_memory=tokens) if reads_apr else None
     estimates = localize_frames(apr, rpr, test_images, np.arange(len(test)), stage.eval_iterations,
                                 profile.eval_batch_size, desc="rpr test", apr_outputs=test_latents)
     metrics = {"test": score(estimates, test, scene_list),

@@ -25,12 +25,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     synth.add_argument("--out", type=Path, required=True, help="dataset folder to write")
     synth.add_argument("--scenes", nargs="+", default=None, help="scene names (default: all)")
-    synth.add_argument("--sequences", type=int, nargs=2, default=(4, 2), metavar=("TRAIN", "TEST"),
-                       help="train and test sequences per scene")
-    synth.add_argument("--frames", type=int, default=250, help="frames per sequence")
+    synth.add_argument("--sequences", type=int, nargs=3, default=(32, 2, 2), metavar=("TRAIN", "VAL", "TEST"),
+                       help="train, validation and test walks per scene")
+    synth.add_argument("--frames", type=int, default=250, help="frames per walk (2 cm apart)")
+    synth.add_argument("--strides", type=int, nargs=3, default=(8, 2, 1), metavar=("TRAIN", "VAL", "TEST"),
+                       help="render every N-th frame of each split's walks")
     synth.add_argument("--resolution", type=_resolution, default=(320, 240), help="WIDTHxHEIGHT")
     synth.add_argument("--seed", type=int, default=0, help="trajectory seed (scenes are fixed by definition)")
-    synth.add_argument("--splits", choices=("train", "test", "both"), default="both",
+    synth.add_argument("--splits", choices=("train", "val", "test", "all"), default="all",
                        help="which splits to render; --splits test --seed N makes held-out data")
     synth.add_argument("--overwrite", action="store_true", help="replace an existing folder")
     synth.set_defaults(handler=_synth)
@@ -44,6 +46,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     index.add_argument("--overwrite", action="store_true", help="rewrite existing label files")
     index.set_defaults(handler=_index)
 
+    cover = sub.add_parser(
+        "coverage",
+        help="chance, oracle nearest view and coverage of a dataset's val/test frames by its training frames",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    cover.add_argument("dataset_dir", type=Path, help="indexed dataset folder (labels/*.csv)")
+    cover.add_argument("--against", type=Path, default=None,
+                       help="score against this folder's training frames (e.g. a held-out --splits test render)")
+    cover.add_argument("--out", type=Path, default=None, help="output folder (default: DATASET_DIR/coverage)")
+    cover.add_argument("--no-plots", action="store_true", help="skip the top-view PNGs")
+    cover.set_defaults(handler=_coverage)
+
 
 def _synth(args: argparse.Namespace) -> int:
     from larpose.synth.render import SynthConfig, main
@@ -51,8 +65,12 @@ def _synth(args: argparse.Namespace) -> int:
     config = SynthConfig(
         scenes=tuple(args.scenes) if args.scenes else None,
         train_sequences=args.sequences[0],
-        test_sequences=args.sequences[1],
+        val_sequences=args.sequences[1],
+        test_sequences=args.sequences[2],
         frames_per_sequence=args.frames,
+        train_stride=args.strides[0],
+        val_stride=args.strides[1],
+        test_stride=args.strides[2],
         width=args.resolution[0],
         height=args.resolution[1],
         seed=args.seed,
@@ -68,4 +86,11 @@ def _index(args: argparse.Namespace) -> int:
 
     out = main(args.dataset_dir, overwrite=args.overwrite)
     print(out)
+    return 0
+
+
+def _coverage(args: argparse.Namespace) -> int:
+    from larpose.data.coverage import main
+
+    main(args.dataset_dir, against=args.against, out_dir=args.out, plots=not args.no_plots)
     return 0

@@ -1,7 +1,8 @@
 """``larpose data index DIR``: the reference CSV labels of a 7Scenes-layout folder.
 
-Writes ``DIR/labels/train.csv`` and ``test.csv`` (every scene together, each scene split by its
-TrainSplit.txt / TestSplit.txt), ``DIR/scenes.json`` if absent (alphabetical; an existing list is
+Writes ``DIR/labels/train.csv``, ``val.csv`` and ``test.csv`` (every scene together, each scene
+split by its TrainSplit.txt / ValSplit.txt / TestSplit.txt; a missing ValSplit.txt is an empty
+validation split, as in 7Scenes, and val.csv is written only if some scene has one), ``DIR/scenes.json`` if absent (alphabetical; an existing list is
 kept and must name exactly the scene folders) and ``DIR/intrinsics.json`` if absent (the 7Scenes
 defaults, allowed only when the images are 640x480). Everything is checked before anything is
 written; the labels folder is replaced atomically. Re-running is cheap to reason about: if the
@@ -20,9 +21,10 @@ from PIL import Image
 from tqdm import tqdm
 
 from larpose.data.intrinsics import INTRINSICS_FILE, SEVEN_SCENES, Intrinsics
-from larpose.data.labels_csv import LabelTable
+from larpose.data.labels_csv import SPLITS, LabelTable
 from larpose.data.scene_list import SCENES_FILE, SceneList
 from larpose.data.sevenscenes import (
+    OPTIONAL_SPLITS,
     SPLIT_FILES,
     Frame,
     check_splits_disjoint,
@@ -37,7 +39,6 @@ from larpose.pose import matrix_to_pose
 log = logging.getLogger(__name__)
 
 LABELS_DIR = "labels"
-SPLITS = ("train", "test")
 
 
 def main(dataset_dir: str | Path, overwrite: bool = False) -> Path:
@@ -49,7 +50,7 @@ def main(dataset_dir: str | Path, overwrite: bool = False) -> Path:
         check_splits_disjoint(dataset_dir / scene)
         for split in SPLITS:
             frames[split].extend(list_frames(dataset_dir, scene, split))
-    all_frames = frames["train"] + frames["test"]
+    all_frames = [frame for split in SPLITS for frame in frames[split]]
     if not all_frames:
         raise DatasetFormatError(dataset_dir, "no frames: every split file is empty")
     intrinsics_path = dataset_dir / INTRINSICS_FILE
@@ -63,6 +64,9 @@ def main(dataset_dir: str | Path, overwrite: bool = False) -> Path:
         _check_image_size(frame, intrinsics)
         poses[frame.pose_path] = matrix_to_pose(read_pose_txt(frame.pose_path))
     tables = {split: _table(frames[split], poses) for split in SPLITS}
+    for split in OPTIONAL_SPLITS:  # written only where some scene has the split file
+        if not any((dataset_dir / scene / SPLIT_FILES[split]).is_file() for scene in scene_list.names):
+            del tables[split]
 
     labels_dir = dataset_dir / LABELS_DIR
     if labels_dir.exists() and not overwrite:
@@ -79,16 +83,19 @@ def main(dataset_dir: str | Path, overwrite: bool = False) -> Path:
     with atomic_dir(labels_dir, overwrite=True) as tmp:
         for split, table in tables.items():
             table.write(tmp / f"{split}.csv")
-    log.info("wrote %d train and %d test labels of %d scenes to %s",
-             len(tables["train"]), len(tables["test"]), len(scene_list), labels_dir)
+    log.info("wrote %s labels of %d scenes to %s", ", ".join(f"{len(t)} {s}" for s, t in tables.items()),
+             len(scene_list), labels_dir)
     return labels_dir
 
 
-def load_split(dataset_dir: str | Path, split: Literal["train", "test"]) -> LabelTable:
-    """The labels of one split, ``DIR/labels/<split>.csv``."""
+def load_split(dataset_dir: str | Path, split: Literal["train", "val", "test"]) -> LabelTable:
+    """The labels of one split, ``DIR/labels/<split>.csv`` (an empty table for a missing optional
+    split: folders indexed before the validation split existed)."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     path = Path(dataset_dir) / LABELS_DIR / f"{split}.csv"
+    if split in OPTIONAL_SPLITS and not path.is_file():
+        return LabelTable.empty()
     if not path.is_file():
         raise DatasetFormatError(path, f"label file is missing; run `larpose data index {dataset_dir}` first")
     return LabelTable.read(path)
@@ -109,9 +116,9 @@ def _scene_list(dataset_dir: Path) -> SceneList:
             path, f"unknown scene folders {unlisted}: not in the scene list {list(scene_list.names)}"
         )
     for name in scene_list.names:
-        for split_file in SPLIT_FILES.values():
+        for split, split_file in SPLIT_FILES.items():
             split_path = dataset_dir / name / split_file
-            if not split_path.is_file():
+            if split not in OPTIONAL_SPLITS and not split_path.is_file():
                 raise DatasetFormatError(split_path, f"split file of listed scene {name!r} is missing")
     return scene_list
 

@@ -21,7 +21,7 @@ from larpose.fsio import atomic_write_text
 from larpose.pose import normalize_quat
 
 COLUMNS = ("scene", "split", "seq", "img_path", "t1", "t2", "t3", "q1", "q2", "q3", "q4")
-SPLITS = ("train", "test")
+SPLITS = ("train", "val", "test")
 QUAT_NORM_TOLERANCE = 1e-3
 """A label quaternion whose norm differs from 1 by more than this is not a rotation."""
 
@@ -78,6 +78,20 @@ class LabelTable:
 
     def __len__(self) -> int:
         return len(self.scene)
+
+    @classmethod
+    def concat(cls, tables: list[LabelTable]) -> LabelTable:
+        """The rows of every table, in order (sources dropped)."""
+        if not tables:
+            return cls.empty()
+        return cls(**{name: np.concatenate([getattr(t, name) for t in tables])
+                      for name in ("scene", "split", "seq", "img_path", "t", "q")})
+
+    @classmethod
+    def empty(cls) -> LabelTable:
+        """A table of no rows."""
+        none = np.zeros(0, dtype=np.str_)
+        return cls(scene=none, split=none, seq=none, img_path=none, t=np.zeros((0, 3)), q=np.zeros((0, 4)))
 
     def select(self, mask_or_indices: np.ndarray) -> LabelTable:
         """The rows picked by a boolean mask (N,) or an integer index array, in that order."""

@@ -22,7 +22,9 @@ from larpose.errors import DatasetFormatError
 from larpose.fsio import atomic_write_bytes, atomic_write_text
 from larpose.pose import RIGID_TOLERANCE, rigidity_error
 
-SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
+SPLIT_FILES = {"train": "TrainSplit.txt", "val": "ValSplit.txt", "test": "TestSplit.txt"}
+OPTIONAL_SPLITS = ("val",)
+"""Splits whose file may be absent (7Scenes itself has no validation split): absent means empty."""
 DEPTH_INVALID = (0, 65535)
 """Raw depth PNG values that mean "no measurement"."""
 
@@ -35,7 +37,7 @@ class Frame:
     """One 7Scenes frame; ``img_path`` is the colour image's path relative to the dataset folder."""
 
     scene: str
-    split: Literal["train", "test"]
+    split: Literal["train", "val", "test"]
     seq: str
     frame_index: int
     img_path: str
@@ -121,13 +123,17 @@ def write_split_file(path: str | Path, sequences: list[int]) -> Path:
 
 
 def check_splits_disjoint(scene_dir: str | Path) -> None:
-    """DatasetFormatError (naming TestSplit.txt and the line) if a sequence is in both splits."""
+    """DatasetFormatError (naming the later split file and the line) if a sequence is in two splits."""
     scene_dir = Path(scene_dir)
-    train = {sequence for sequence, _ in _read_split_lines(scene_dir / SPLIT_FILES["train"])}
-    test_path = scene_dir / SPLIT_FILES["test"]
-    for sequence, line in _read_split_lines(test_path):
-        if sequence in train:
-            raise DatasetFormatError(test_path, f"sequence {sequence} is also in {SPLIT_FILES['train']}", line=line)
+    seen: dict[int, str] = {}
+    for split, name in SPLIT_FILES.items():
+        path = scene_dir / name
+        if split in OPTIONAL_SPLITS and not path.is_file():
+            continue
+        for sequence, line in _read_split_lines(path):
+            if sequence in seen:
+                raise DatasetFormatError(path, f"sequence {sequence} is also in {seen[sequence]}", line=line)
+            seen[sequence] = name
 
 
 def read_depth_png(path: str | Path, depth_unit_m: float = 0.001) -> np.ndarray:
@@ -178,8 +184,9 @@ def list_scenes(dataset_dir: str | Path) -> list[str]:
     )
 
 
-def list_frames(dataset_dir: str | Path, scene: str, split: Literal["train", "test"]) -> list[Frame]:
-    """Frames of one scene and split: sequences in split-file order, frames by index.
+def list_frames(dataset_dir: str | Path, scene: str, split: Literal["train", "val", "test"]) -> list[Frame]:
+    """Frames of one scene and split: sequences in split-file order, frames by index (none for an
+    optional split without its file).
 
     Every sequence named by the split file must exist and hold at least one colour image, and
     every colour image needs its ``.pose.txt`` (the depth PNG is optional and not checked).
@@ -189,6 +196,8 @@ def list_frames(dataset_dir: str | Path, scene: str, split: Literal["train", "te
     dataset_dir = Path(dataset_dir)
     scene_dir = dataset_dir / scene
     split_path = scene_dir / SPLIT_FILES[split]
+    if split in OPTIONAL_SPLITS and not split_path.is_file():
+        return []
     frames = []
     for sequence, line in _read_split_lines(split_path):
         seq = sequence_dir_name(sequence)

@@ -40,7 +40,7 @@ def write_contact_sheet(path: Path, scene: Scene, root: Path, plans: list[Sequen
         from matplotlib.patches import Rectangle
     except ImportError:
         raise MissingExtraError("synth", "matplotlib") from None
-    frames = [(plan, i) for plan in plans for i in range(len(plan.poses))]
+    frames = [(plan, int(i)) for plan in plans for i in plan.frame_indices]
     picks = [frames[int(k)] for k in np.linspace(0, len(frames) - 1, min(SAMPLE_FRAMES, len(frames)))]
 
     fig = Figure(figsize=(12.8, 4.4), dpi=80)
@@ -64,13 +64,22 @@ def write_contact_sheet(path: Path, scene: Scene, root: Path, plans: list[Sequen
         else:
             ax.add_patch(Rectangle(corner, w, h, color="#c9b38a" if box.walkable else "#8c8c8c", alpha=0.6, lw=0))
     colors = {"train": iter(["#1f4e9c", "#2f7bd8", "#5aa0e8", "#8cc2f0", "#3060a0", "#4f8fd0"]),
+              "val": iter(["#2e8b57", "#6b8e23", "#3cb371", "#556b2f"]),
               "test": iter(["#c0392b", "#e67e22", "#d35400", "#e74c3c"])}
+    labelled = set()
     for plan in plans:
-        color = next(colors[plan.split], "#444444")
+        if plan.split == "train":  # many walks: one faint colour, one legend entry
+            color, lw, label = "#5a86c8", 0.6, None if "train" in labelled else "train walks"
+            labelled.add("train")
+        else:
+            color, lw, label = next(colors[plan.split], "#444444"), 1.4, f"{plan.split} seq-{plan.sequence:02d}"
         xy = plan.poses[:, :2, 3]
-        ax.plot(xy[:, 0], xy[:, 1], color=color, lw=1.2, label=f"{plan.split} seq-{plan.sequence:02d}")
+        ax.plot(xy[:, 0], xy[:, 1], color=color, lw=lw, label=label)
         ax.plot(xy[:1, 0], xy[:1, 1], "o", color=color, ms=3)
-        step = slice(0, None, ARROW_EVERY)
+        if plan.split == "train":
+            continue
+        step = slice(0, None, max(1, ARROW_EVERY // int(plan.frame_indices[1] - plan.frame_indices[0]))
+                     if len(plan.frame_indices) > 1 else 1)
         forward = plan.poses[step, :2, 2]
         ax.quiver(xy[step, 0], xy[step, 1], forward[:, 0], forward[:, 1], color=color, angles="xy",
                   scale_units="xy", scale=4.0, width=0.004)

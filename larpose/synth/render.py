@@ -3,18 +3,23 @@
     DIR/<scene>/seq-XX/frame-XXXXXX.color.png   8-bit RGB
     DIR/<scene>/seq-XX/frame-XXXXXX.depth.png   uint16 z-depth in millimetres (0 = invalid)
     DIR/<scene>/seq-XX/frame-XXXXXX.pose.txt    4x4 world_from_cam (camera x right, y down, z forward)
-    DIR/<scene>/TrainSplit.txt, TestSplit.txt   ``sequenceN`` lines
-    DIR/labels/train.csv, test.csv              reference CSV labels (img_path relative to DIR)
+    DIR/<scene>/TrainSplit.txt, ValSplit.txt, TestSplit.txt   ``sequenceN`` lines
+    DIR/labels/train.csv, val.csv, test.csv     reference CSV labels (img_path relative to DIR)
     DIR/scenes.json, DIR/intrinsics.json        scene list (id order) and pinhole intrinsics
-    DIR/synth.json                              config, versions and the dataset hash
+    DIR/synth.json                              config, versions, the dataset hash and the coverage
     DIR/contact_sheets/<scene>.png              sample frames and a top-down plot of the trajectories
 
 Scene geometry and textures come from the scene definitions (larpose.synth.scenes) alone; the
 trajectories, lighting and sensor noise from ``seed``. Sequences are numbered train first
-(seq-01 .. seq-NT), then test (seq-NT+1 .. seq-NT+NE), whichever splits are rendered, and each
+(seq-01 .. seq-NT), then validation, then test, whichever splits are rendered, and each
 sequence's randomness depends on (seed, scene, split, number) only, so ``--splits test --seed 7``
 renders held-out test sequences over the same scenes. It writes a complete dataset folder of its
-own holding only the test sequences (TrainSplit.txt empty, labels/train.csv header only).
+own holding only the test sequences (the other split files empty, their labels header only).
+
+Every sequence is a walk of ``frames_per_sequence`` frames of which every ``<split>_stride``-th is
+rendered (frames keep their walk index: frame-000000, frame-000004, ...). Many short-strided
+training walks cover a room the way 7Scenes' training sequences do, for the same number of
+rendered frames as a few dense ones (``larpose.data.coverage``).
 
 The focal length is 7Scenes' 585 px at 640x480 scaled to the resolution (292.5 px at 320x240),
 principal point at the image centre (width / 2, height / 2). The folder is written atomically.
@@ -38,6 +43,7 @@ from typing import Literal
 import numpy as np
 from tqdm import tqdm
 
+from larpose.data.coverage import coverage
 from larpose.data.intrinsics import SEVEN_SCENES, Intrinsics
 from larpose.data.labels_csv import LabelTable
 from larpose.data.scene_list import SceneList
@@ -60,10 +66,12 @@ from larpose.synth.trajectories import TrajectoryConfig, sample_trajectory, smoo
 
 log = logging.getLogger(__name__)
 
-SPLIT_CODES = {"train": 0, "test": 1}
+SPLIT_CODES = {"train": 0, "test": 1, "val": 2}
+SPLIT_ORDER = ("train", "val", "test")
+"""Sequence numbering order of the splits."""
 COLOR_PNG_ZLIB_LEVEL = 1
 """zlib level of colour PNGs: with sensor noise, higher levels cost 1.5-2x the time for 2-4 % less."""
-HASH_EXCLUDES = ("synth.json", "contact_sheets/")
+HASH_EXCLUDES = ("synth.json", "contact_sheets/", "coverage/")
 """Files outside the dataset hash: the metadata file holding it and the plots."""
 FRAMES_PER_TASK = 25
 
@@ -74,14 +82,21 @@ class SynthConfig:
 
     scenes: tuple[str, ...] | None = None
     """Scene names (default: all of larpose.synth.scenes.SCENES, in that order)."""
-    train_sequences: int = 4
+    train_sequences: int = 32
+    val_sequences: int = 2
     test_sequences: int = 2
     frames_per_sequence: int = 250
+    """Frames of one walk (2 cm apart); every `<split>_stride`-th is rendered."""
+    train_stride: int = 8
+    """32 training walks of every 8th frame (7,168 frames) cover the test walks 95 % within
+    0.5 m / 30 deg; 4 dense walks (7,000 frames) covered 37 % (larpose.data.coverage)."""
+    val_stride: int = 2
+    test_stride: int = 1
     width: int = 320
     height: int = 240
     seed: int = 0
     """Trajectory, lighting and noise seed (non-negative); geometry and textures do not depend on it."""
-    splits: Literal["train", "test", "both"] = "both"
+    splits: Literal["train", "val", "test", "all"] = "all"
     noise_std: float = 2.0
     """Gaussian sensor noise; 0 turns it off."""
     blur_sigma_px: float = 0.6
@@ -99,13 +114,18 @@ class SynthConfig:
     def scene_names(self) -> tuple[str, ...]:
         return tuple(SCENES) if self.scenes is None else tuple(self.scenes)
 
+    def sequence_count(self, split: str) -> int:
+        return {"train": self.train_sequences, "val": self.val_sequences, "test": self.test_sequences}[split]
+
+    def stride(self, split: str) -> int:
+        return {"train": self.train_stride, "val": self.val_stride, "test": self.test_stride}[split]
+
     def sequences(self, split: str) -> list[int]:
         """Sequence numbers of a split (empty if the split is not rendered)."""
-        if self.splits not in (split, "both"):
+        if self.splits not in (split, "all"):
             return []
-        if split == "train":
-            return list(range(1, self.train_sequences + 1))
-        return list(range(self.train_sequences + 1, self.train_sequences + self.test_sequences + 1))
+        first = 1 + sum(self.sequence_count(s) for s in SPLIT_ORDER[: SPLIT_ORDER.index(split)])
+        return list(range(first, first + self.sequence_count(split)))
 
     def camera(self) -> PinholeCamera:
         return PinholeCamera(
@@ -126,11 +146,13 @@ def check_config(config: SynthConfig) -> None:
         problems.append(f"unknown scenes {unknown}; the scenes are {list(SCENES)}")
     if len(set(config.scene_names())) != len(config.scene_names()) or not config.scene_names():
         problems.append("scenes must be distinct and at least one")
-    if config.splits not in ("train", "test", "both"):
-        problems.append(f"splits must be train, test or both, got {config.splits!r}")
-    if config.train_sequences < 0 or config.test_sequences < 0:
+    if config.splits not in (*SPLIT_ORDER, "all"):
+        problems.append(f"splits must be train, val, test or all, got {config.splits!r}")
+    elif min(config.sequence_count(s) for s in SPLIT_ORDER) < 0:
         problems.append("sequence counts must be non-negative")
-    if not config.sequences("train") and not config.sequences("test"):
+    elif min(config.stride(s) for s in SPLIT_ORDER) < 1:
+        problems.append("frame strides must be at least 1")
+    elif not any(config.sequences(s) for s in SPLIT_ORDER):
         problems.append(f"no sequences to render for splits={config.splits!r}")
     if config.frames_per_sequence < 1 or config.width < 8 or config.height < 8:
         problems.append("need at least 1 frame per sequence and 8x8 pixels")
@@ -282,11 +304,13 @@ def gaussian_blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SequencePlan:
-    """One sequence to render: poses (N, 4, 4) world_from_cam, exposure (N,) per frame."""
+    """One sequence to render: frame_indices (N,) along the walk, poses (N, 4, 4) world_from_cam,
+    exposure (N,) per frame."""
 
     scene: str
     split: str
     sequence: int
+    frame_indices: np.ndarray
     poses: np.ndarray
     lighting: Lighting
     exposure: np.ndarray
@@ -302,7 +326,7 @@ def plan_sequences(config: SynthConfig) -> list[SequencePlan]:
     for name in config.scene_names():
         scene = get_scene(name)
         geometry = SceneGeometry(scene, {t: i for i, t in enumerate(scene.texture_names)})
-        for split in ("train", "test"):
+        for split in SPLIT_ORDER:
             for sequence in config.sequences(split):
                 rng = stream(config.seed, name, split, sequence, TAG_TRAJECTORY)
                 poses = sample_trajectory(scene, geometry, config.frames_per_sequence, rng, config.trajectory)
@@ -313,7 +337,8 @@ def plan_sequences(config: SynthConfig) -> list[SequencePlan]:
                     exposure = 1.0 + 0.04 * smooth_noise(light_rng, n, 30.0)
                 else:
                     lighting, exposure = NEUTRAL_LIGHTING, np.ones(n)
-                plans.append(SequencePlan(name, split, sequence, poses, lighting, exposure))
+                kept = np.arange(0, n, config.stride(split))
+                plans.append(SequencePlan(name, split, sequence, kept, poses[kept], lighting, exposure[kept]))
     return plans
 
 
@@ -352,19 +377,20 @@ def _render_task(task: _Task) -> list[tuple[str, str]]:
     digests: list[tuple[str, str]] = []
     pending: list[Future] = []
     with ThreadPoolExecutor(max_workers=1) as writer:
-        for index in range(task.start, task.stop):
+        for k in range(task.start, task.stop):
+            index = int(plan.frame_indices[k])
             noise_rng = stream(config.seed, plan.scene, plan.split, plan.sequence, TAG_NOISE, index)
             rgb, depth = renderer.render(
-                plan.poses[index],
+                plan.poses[k],
                 plan.lighting,
-                exposure=float(plan.exposure[index]),
+                exposure=float(plan.exposure[k]),
                 noise_rng=noise_rng,
                 noise_std=config.noise_std,
                 blur_sigma_px=config.blur_sigma_px,
                 vignette=config.vignette,
             )
             stem = f"{plan.seq_dir}/{frame_stem(index)}"
-            pending.append(writer.submit(_write_frame, root, stem, rgb, depth, plan.poses[index]))
+            pending.append(writer.submit(_write_frame, root, stem, rgb, depth, plan.poses[k]))
             if len(pending) > 2:  # at most a couple of frames in memory
                 digests += pending.pop(0).result()
         for future in pending:
@@ -455,19 +481,33 @@ def intrinsics_of(config: SynthConfig) -> Intrinsics:
 
 
 def _labels(plans: list[SequencePlan], split: str) -> LabelTable:
-    rows = [(p, i) for p in plans if p.split == split for i in range(len(p.poses))]
+    rows = [(p, k) for p in plans if p.split == split for k in range(len(p.poses))]
     t = np.zeros((len(rows), 3))
     q = np.zeros((len(rows), 4))
-    for r, (plan, i) in enumerate(rows):
-        t[r], q[r] = matrix_to_pose(plan.poses[i])
+    for r, (plan, k) in enumerate(rows):
+        t[r], q[r] = matrix_to_pose(plan.poses[k])
     return LabelTable(
         scene=np.array([p.scene for p, _ in rows], dtype=np.str_),
         split=np.array([split] * len(rows), dtype=np.str_),
         seq=np.array([sequence_dir_name(p.sequence) for p, _ in rows], dtype=np.str_),
-        img_path=np.array([f"{p.seq_dir}/{frame_stem(i)}.color.png" for p, i in rows], dtype=np.str_),
+        img_path=np.array([f"{p.seq_dir}/{frame_stem(int(p.frame_indices[k]))}.color.png" for p, k in rows],
+                          dtype=np.str_),
         t=t,
         q=q,
     )
+
+
+def _coverage(plans: list[SequencePlan]) -> dict:
+    """larpose.data.coverage of the val and test walks by the training walks (none without both)."""
+    train = _labels(plans, "train")
+    report = {}
+    for split in ("val", "test"):
+        query = _labels(plans, split)
+        if len(train) and len(query):
+            report[split] = coverage(query, train)
+            log.info("%s coverage: %.1f %% within 0.5 m / 30 deg, nearest view %.3f m (mean of medians)", split,
+                     100 * report[split]["overall"]["covered_50cm_30deg"], report[split]["overall"]["oracle_position_m"])
+    return report
 
 
 def _versions() -> dict[str, str]:
@@ -495,7 +535,7 @@ def main(config: SynthConfig, out_dir: str | Path, overwrite: bool = False) -> P
             for split, filename in SPLIT_FILES.items():
                 write_split_file(tmp / name / filename, config.sequences(split))
         digests = _render_all(config, plans, tmp)
-        for split in ("train", "test"):
+        for split in SPLIT_ORDER:
             _labels(plans, split).write(tmp / "labels" / f"{split}.csv")
         SceneList(config.scene_names()).write(tmp / "scenes.json")
         intrinsics_of(config).write(tmp / "intrinsics.json")
@@ -509,6 +549,7 @@ def main(config: SynthConfig, out_dir: str | Path, overwrite: bool = False) -> P
             from larpose.synth.contact_sheet import write_contact_sheets
 
             write_contact_sheets(tmp, config, plans)
+        coverage_report = _coverage(plans)
         config_dict = asdict(config)
         config_dict["scenes"] = list(config.scene_names())
         atomic_write_json(
@@ -519,9 +560,10 @@ def main(config: SynthConfig, out_dir: str | Path, overwrite: bool = False) -> P
                 "seed": config.seed,
                 "scenes": list(config.scene_names()),
                 "sequences": {
-                    name: {split: config.sequences(split) for split in ("train", "test")} for name in config.scene_names()
+                    name: {split: config.sequences(split) for split in SPLIT_ORDER} for name in config.scene_names()
                 },
                 "frames": sum(len(p.poses) for p in plans),
+                "coverage": coverage_report,
                 "versions": _versions(),
                 "dataset_hash": digest,
                 "dataset_hash_files": len(digests),

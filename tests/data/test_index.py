@@ -7,6 +7,7 @@ import pytest
 from PIL import Image
 
 from larpose.cli import main as cli_main
+from larpose.data.sevenscenes import read_split_file
 from larpose.data.index import load_split, main
 from larpose.data.intrinsics import SEVEN_SCENES, Intrinsics
 from larpose.data.scene_list import SceneList
@@ -170,7 +171,30 @@ def test_rejects_missing_labels_with_a_hint(tmp_path):
         load_split(tmp_path, "test")
     assert err.value.path == tmp_path / "labels" / "test.csv"
     with pytest.raises(ValueError, match="split must be"):
-        load_split(tmp_path, "val")
+        load_split(tmp_path, "validation")
+    assert len(load_split(tmp_path, "val")) == 0  # optional: absent means empty
+
+
+def test_val_split_file_is_optional_and_indexed_when_present(tiny_dataset, tmp_path):
+    import shutil
+
+    from larpose.data.sevenscenes import write_split_file
+
+    root, _ = tiny_dataset
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy)
+    shutil.rmtree(copy / "labels", ignore_errors=True)
+    scene = sorted(p for p in copy.iterdir() if (p / "TrainSplit.txt").is_file())[0]
+    moved, *kept = read_split_file(scene / "TestSplit.txt")
+    write_split_file(scene / "TestSplit.txt", kept)
+    write_split_file(scene / "ValSplit.txt", [moved])
+    main(copy)
+    val = load_split(copy, "val")
+    assert len(val) > 0 and set(val.seq.tolist()) == {f"seq-{moved:02d}"} and set(val.split.tolist()) == {"val"}
+    assert f"seq-{moved:02d}" not in set(load_split(copy, "test").seq.tolist())
+    write_split_file(scene / "ValSplit.txt", [read_split_file(scene / "TrainSplit.txt")[0]])
+    with pytest.raises(DatasetFormatError, match="also in TrainSplit.txt"):
+        main(copy, overwrite=True)
 
 
 def test_cli_data_index(tiny_dataset, capsys):

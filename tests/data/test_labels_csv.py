@@ -98,7 +98,7 @@ def test_rejects_non_unit_quaternion(tmp_path):
 
 def test_rejects_unknown_split_and_empty_fields(tmp_path):
     with pytest.raises(DatasetFormatError, match="split must be one of") as err:
-        LabelTable.read(write_csv(tmp_path, REAL_ROW.replace(",test,", ",val,")))
+        LabelTable.read(write_csv(tmp_path, REAL_ROW.replace(",test,", ",validation,")))
     assert err.value.line == 2
     with pytest.raises(DatasetFormatError, match="scene is empty") as err:
         LabelTable.read(write_csv(tmp_path, REAL_ROW, REAL_ROW[len("chess"):]))

@@ -48,6 +48,19 @@ def test_token_grids_follow_the_feature_strides(apr, images):
     assert seen["rot"] == (2, (IMAGE_SIZE // 8) ** 2, 256)
 
 
+def test_rot_pool_shrinks_the_orientation_tokens_and_maps_give_the_same_latents(tiny_apr_config, images):
+    torch.manual_seed(0)
+    apr = MSTransformer(dataclasses.replace(tiny_apr_config, rot_pool=2)).eval()
+    seen = {}
+    apr.branch_rot.encoder.register_forward_hook(lambda module, args, out: seen.update(rot=out.shape))
+    with torch.no_grad():
+        from_images = apr.encode(images)
+        from_maps = apr.encode_maps(apr.feature_maps(images))
+    assert seen["rot"] == (2, (IMAGE_SIZE // 16) ** 2, 256)
+    torch.testing.assert_close(from_maps.latent_q_all, from_images.latent_q_all)
+    torch.testing.assert_close(apr.decode(from_maps).pose, apr(images).pose)
+
+
 def test_scene_selection_argmax_without_scene(apr, images):
     with torch.no_grad():
         latents = apr.encode(images)

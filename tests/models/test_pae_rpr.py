@@ -83,7 +83,7 @@ def test_refine_step_recovers_the_query_from_an_exact_relative_pose(rng):
     t_rel, q_rel = np_pose.relative_pose(t_query, q_query, t_pose, q_pose)
     rpr = _rpr()
     rel_b7 = torch.from_numpy(np.concatenate([t_rel, q_rel], 1)).float()
-    rpr.relative = lambda z_x, z_q, pose_b7, scene_b: rel_b7
+    rpr.relative = lambda z_x, z_q, pose_b7, scene_b, memory=None: rel_b7
     pose_b7 = torch.from_numpy(np.concatenate([t_pose, q_pose], 1)).float()
     refined = rpr.refine_step(torch.zeros(3, 256), torch.zeros(3, 256), pose_b7, torch.zeros(3, dtype=torch.int64))
     np.testing.assert_allclose(refined[:, :3].numpy(), t_query, atol=1e-5)
@@ -96,7 +96,7 @@ def test_modes_need_matching_visual_encoder(tiny_apr_config, images):
         PAERPR(PAERPRConfig(visual_encoder="paper"), pae)
     with pytest.raises(ValueError, match="needs no visual encoder"):
         PAERPR(PAERPRConfig(), pae, MSTransformer(tiny_apr_config))
-    with pytest.raises(ValueError, match="'shared' or 'paper'"):
+    with pytest.raises(ValueError, match="'shared', 'paper' or 'tokens'"):
         PAERPRConfig(visual_encoder="frozen")
     with pytest.raises(RuntimeError, match="shared"):
         PAERPR(PAERPRConfig(), pae).encode_image(images, torch.zeros(2, dtype=torch.int64))
@@ -114,3 +114,29 @@ def test_paper_mode_uses_its_own_ms_transformer(tiny_apr_config, images):
     torch.testing.assert_close(rel, expected)
     with pytest.raises(ValueError, match="exactly one"):
         rpr(pose, scene)
+
+
+def test_tokens_mode_attends_to_the_image_memory():
+    """"tokens": the six tokens cross-attend to the APR's memory; other memory, other relative pose."""
+    rpr = _rpr(visual_encoder="tokens")
+    z_x, z_q, pose, scene = _inputs()
+    g = torch.Generator().manual_seed(3)
+    memory = torch.randn(3, 10, 256, generator=g)
+    with torch.no_grad():
+        rel = rpr.relative(z_x, z_q, pose, scene, memory)
+        other = rpr.relative(z_x, z_q, pose, scene, memory.flip(1) * 2)
+        refined = rpr.refine_step(z_x, z_q, pose, scene, memory)
+    assert rel.shape == (3, 7) and refined.shape == (3, 7)
+    assert not torch.allclose(rel, other, atol=1e-4)
+    with pytest.raises(ValueError, match="needs the APR's memory"):
+        rpr.relative(z_x, z_q, pose, scene)
+    with pytest.raises(ValueError, match="takes no memory"):
+        _rpr().relative(z_x, z_q, pose, scene, memory)
+
+
+def test_apr_memory_holds_both_branches_tokens(tiny_apr_config, images):
+    apr = MSTransformer(tiny_apr_config).eval()
+    with torch.no_grad():
+        latents = apr.encode(images)
+    side = images.shape[-1]
+    assert latents.memory.shape == (2, (side // 16) ** 2 + (side // 8) ** 2, 256)

@@ -32,7 +32,9 @@ def test_layout_matches_the_7scenes_contract(tiny_dataset):
     for scene in ("stairs", "aisle"):
         assert (root / scene / "TrainSplit.txt").read_text() == "sequence1\n"
         assert (root / scene / "TestSplit.txt").read_text() == "sequence2\n"
-        assert sorted(p.name for p in (root / scene).iterdir()) == ["TestSplit.txt", "TrainSplit.txt", "seq-01", "seq-02"]
+        assert sorted(p.name for p in (root / scene).iterdir()) == ["TestSplit.txt", "TrainSplit.txt", "ValSplit.txt", "seq-01",
+                                                            "seq-02"]
+        assert (root / scene / "ValSplit.txt").read_text() == ""
         for seq in (1, 2):
             assert len(list((root / scene / f"seq-{seq:02d}").iterdir())) == 3 * 3
             color, depth, pose = frame_files(root, scene, seq, 2)
@@ -70,17 +72,17 @@ def test_synth_json_records_config_versions_and_the_dataset_hash(tiny_dataset):
     meta = json.loads((tiny_dataset / "synth.json").read_text())
     assert meta["config"]["scenes"] == ["stairs", "aisle"]
     assert meta["config"]["frames_per_sequence"] == 3 and meta["seed"] == 0
-    assert meta["sequences"]["aisle"] == {"train": [1], "test": [2]}
+    assert meta["sequences"]["aisle"] == {"train": [1], "val": [], "test": [2]}
     assert meta["frames"] == 12 and set(meta["versions"]) >= {"numpy", "pillow", "scikit-image"}
     assert meta["dataset_hash"] == dataset_hash(tiny_dataset)
-    assert meta["dataset_hash_files"] == 12 * 3 + 4 + 2 + 2  # frames, split files, labels, json files
+    assert meta["dataset_hash_files"] == 12 * 3 + 6 + 3 + 2  # frames, split files, labels, json files
 
 
 def test_same_seed_gives_the_same_bytes_also_with_two_worker_processes(tiny_dataset, tmp_path):
     """The CLI's defaults (2 spawned workers) render byte-identical files to TINY's in-process run."""
     out = tmp_path / "again"
-    assert cli_main(["data", "synth", "--out", str(out), "--scenes", "stairs", "aisle", "--sequences", "1", "1",
-                     "--frames", "3", "--resolution", "64x48", "--seed", "0"]) == 0
+    assert cli_main(["data", "synth", "--out", str(out), "--scenes", "stairs", "aisle", "--sequences", "1", "0", "1",
+                     "--strides", "1", "1", "1", "--frames", "3", "--resolution", "64x48", "--seed", "0"]) == 0
     assert json.loads((out / "synth.json").read_text())["config"]["workers"] == 2
     assert dataset_hash(out) == dataset_hash(tiny_dataset)
     color = frame_files(out, "aisle", 2, 1)[0]
@@ -104,6 +106,42 @@ def test_held_out_test_split_with_another_seed(tiny_dataset, tmp_path):
     t0 = index.load_split(tiny_dataset, "test").t
     t7 = index.load_split(held_out, "test").t
     assert np.linalg.norm(t0 - t7, axis=1).min() > 0.05
+
+
+def test_validation_walks_and_frame_strides(tmp_path):
+    """Splits are numbered train, val, test; a stride renders every n-th frame of a walk, named by its index."""
+    config = dataclasses.replace(TINY, scenes=("aisle",), train_sequences=2, val_sequences=1, frames_per_sequence=9,
+                                 train_stride=4, val_stride=2, contact_sheets=False)
+    root = main(config, out_dir=tmp_path / "strided")
+    assert [read_split_file(root / "aisle" / f) for f in ("TrainSplit.txt", "ValSplit.txt", "TestSplit.txt")] == \
+        [[1, 2], [3], [4]]
+    names = sorted(p.name for p in (root / "aisle" / "seq-01").glob("*.color.png"))
+    assert names == [f"frame-{i:06d}.color.png" for i in (0, 4, 8)]
+    assert len(index.load_split(root, "val")) == 5 and len(index.load_split(root, "test")) == 9
+    # the strided walk is the dense walk subsampled: the same poses at the kept indices
+    dense = main(dataclasses.replace(config, train_stride=1, splits="train"), out_dir=tmp_path / "dense")
+    for i in (0, 4, 8):
+        np.testing.assert_array_equal(read_pose_txt(frame_files(root, "aisle", 1, i)[2]),
+                                      read_pose_txt(frame_files(dense, "aisle", 1, i)[2]))
+        assert frame_files(root, "aisle", 1, i)[0].read_bytes() == frame_files(dense, "aisle", 1, i)[0].read_bytes()
+    meta = json.loads((root / "synth.json").read_text())
+    assert meta["sequences"]["aisle"] == {"train": [1, 2], "val": [3], "test": [4]}
+    assert set(meta["coverage"]) == {"val", "test"}
+    assert 0 <= meta["coverage"]["test"]["overall"]["covered_50cm_30deg"] <= 1
+    assert meta["coverage"]["test"]["scenes"]["aisle"]["frames"] == 9
+
+
+def test_default_benchmark_covers_its_test_walks_like_7scenes():
+    """The default config's trajectories (no pixels rendered): >= 85 % of test frames within 0.5 m /
+    30 deg of a training frame (>= 70 % in every scene) and a nearest view <= 0.30 m (mean of medians)."""
+    from larpose.data.coverage import coverage
+    from larpose.synth.render import _labels, plan_sequences
+
+    plans = plan_sequences(SynthConfig())
+    overall = coverage(_labels(plans, "test"), _labels(plans, "train"))["overall"]
+    assert len(_labels(plans, "train")) < 7500
+    assert overall["covered_50cm_30deg"] >= 0.85 and overall["min_scene_covered_50cm_30deg"] >= 0.70
+    assert overall["oracle_position_m"] <= 0.30
 
 
 def backproject(root, intrinsics, a, b, world_from_b=None):

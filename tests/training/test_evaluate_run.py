@@ -77,8 +77,9 @@ def test_nearest_variant_refines_from_the_retrieved_training_pose(smoke_run, tin
         scene = torch.from_numpy(out["scene"])
         latents = query_latents(apr.eval(), rpr.eval(), img, scene)
         start = torch.from_numpy(train.poses[out[NEAREST_ROW]])
-        first = rpr.refine_step(*latents, start, scene)
-        second = rpr.refine_step(*latents, first, scene)
+        z_x, z_q, memory = latents
+        first = rpr.refine_step(z_x, z_q, start, scene, memory)
+        second = rpr.refine_step(z_x, z_q, first, scene, memory)
     np.testing.assert_allclose(out["nearest_refined_1"], first.double().numpy(), atol=1e-5)
     np.testing.assert_allclose(out["nearest_refined_2"], second.double().numpy(), atol=1e-5)
     assert not np.allclose(out["nearest_refined_1"], out["refined_1"], atol=1e-4)
@@ -123,8 +124,11 @@ def test_eval_command_writes_frames_csv_and_summary(smoke_run, tiny_dataset, tmp
     summary = json.loads((run / "eval" / "test_summary.json").read_text())
     assert summary["apr_outputs"] == "computed"  # no cache/ was copied
     methods = ["apr", "refined_1", "refined_2", "refined_3", "nearest", "nearest_refined_1", "nearest_refined_2",
-               "nearest_refined_3"]
+               "nearest_refined_3", "chance", "retrieval_top1", "retrieval_topk", "oracle"]
     assert list(summary["methods"]) == methods and summary["iterations"] == 3
+    assert summary["ratio_to_chance"]["chance"] == {"position": 1.0, "orientation": 1.0}
+    assert summary["ratio_to_chance"]["apr"]["position"] == pytest.approx(
+        summary["headline"]["apr"]["position_m"] / summary["headline"]["chance"]["position_m"])
     _, train, test = load_dataset(tiny_dataset)
     assert summary["frames"] == len(test) and summary["nearest_database"]["frames"] == len(train)
     assert set(summary["checkpoints"]) == {"apr.pt", "pae.pt", "rpr.pt"}
@@ -186,7 +190,7 @@ def test_eval_of_the_apr_alone_needs_no_rpr(smoke_run, tiny_dataset, tmp_path):
         evaluate_run.main(run, tiny_dataset, iterations=2, threads=1)
     summary = json.loads(evaluate_run.main(run, tiny_dataset, iterations=0, out=tmp_path / "out",
                                            threads=1).read_text())
-    assert list(summary["methods"]) == ["apr"]
+    assert list(summary["methods"]) == ["apr", "chance", "retrieval_top1", "retrieval_topk", "oracle"]
     apr = json.loads((smoke_run / "apr_metrics.json").read_text())["test"]["apr"]
     assert summary["methods"]["apr"]["mean_of_medians"] == pytest.approx(apr["mean_of_medians"])
     assert (tmp_path / "out" / "test_frames.csv").is_file()

@@ -1,0 +1,67 @@
+"""The frozen-backbone path: cached maps give what the image path gives, and the APR trains on them."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from models.ms_transformer import MSTransformer  # noqa: E402
+from training.datasets import FrameImages, load_dataset  # noqa: E402
+from training.feature_cache import CACHE_DTYPE, backbone_features, batch_maps, epoch_views  # noqa: E402
+from training.profiles import SMOKE  # noqa: E402
+
+
+@pytest.fixture
+def apr():
+    torch.manual_seed(0)
+    return MSTransformer(SMOKE.apr.model_config(2)).eval()
+
+
+def test_cached_maps_give_the_latents_of_the_augmented_images(apr, tiny_dataset, tmp_path):
+    _, train, _ = load_dataset(tiny_dataset)
+    images = FrameImages(tiny_dataset, train.labels, SMOKE.image, seed=5)
+    maps = backbone_features(tmp_path, apr, images, views=2, batch_size=8)
+    assert {name: m.shape[:2] for name, m in maps.items()} == {"reduction_3": (2, len(train)),
+                                                              "reduction_4": (2, len(train))}
+    assert all(m.dtype == CACHE_DTYPE for m in maps.values())
+    rows = np.array([3, 0, 7])
+    views = np.zeros(len(train), dtype=np.int64)
+    views[rows] = [1, 0, 1]
+    with torch.no_grad():
+        cached = apr.encode_maps(batch_maps(maps, views, rows))
+        for i, (row, view) in enumerate(zip(rows, views[rows])):
+            direct = apr.encode(images.train_batch(np.array([row]), epoch=int(view)))
+            torch.testing.assert_close(cached.latent_x_all[i:i + 1], direct.latent_x_all, atol=2e-2, rtol=2e-2)
+            torch.testing.assert_close(cached.latent_q_all[i:i + 1], direct.latent_q_all, atol=2e-2, rtol=2e-2)
+    # the two views are different augmentations, and a second call reads the cache file
+    assert not torch.equal(maps["reduction_4"][0], maps["reduction_4"][1])
+    again = backbone_features(tmp_path, apr, images, views=2, batch_size=8)
+    assert torch.equal(again["reduction_3"], maps["reduction_3"])
+    assert (tmp_path / "cache" / "backbone_train.pt").is_file()
+
+
+def test_cache_is_recomputed_when_the_backbone_changes(apr, tiny_dataset, tmp_path):
+    _, train, _ = load_dataset(tiny_dataset)
+    images = FrameImages(tiny_dataset, train.labels, SMOKE.image)
+    first = backbone_features(tmp_path, apr, images, views=1, batch_size=8)
+    with torch.no_grad():
+        apr.backbone.stem[0].weight.mul_(0.5)
+    second = backbone_features(tmp_path, apr, images, views=1, batch_size=8)
+    assert not torch.equal(first["reduction_4"], second["reduction_4"])
+
+
+def test_epoch_views_are_seeded_and_cover_every_view():
+    a, b = epoch_views(0, 3, 1000, 4), epoch_views(0, 3, 1000, 4)
+    np.testing.assert_array_equal(a, b)
+    assert set(a.tolist()) == {0, 1, 2, 3}
+    assert not np.array_equal(a, epoch_views(0, 4, 1000, 4))
+
+
+def test_frozen_backbone_is_not_trained(smoke_run):
+    from training.checkpoint import load_checkpoint
+
+    state = load_checkpoint(smoke_run / "apr.pt")["state_dict"]
+    fresh = MSTransformer(SMOKE.apr.model_config(2)).state_dict()
+    backbone = [k for k in state if k.startswith("backbone.") and "running" not in k and "num_batches" not in k]
+    assert backbone and all(torch.equal(state[k], fresh[k]) for k in backbone)
+    assert not torch.equal(state["branch_t.input_proj.weight"], fresh["branch_t.input_proj.weight"])
