@@ -26,6 +26,7 @@ _FLAGS = (
     ("--threads", "threads", int, "onnxruntime intra-op threads per session (default: physical cores // workers)"),
     ("--max-body-bytes", "max_body_bytes", int, "largest request body in bytes (default 10 MiB)"),
     ("--max-image-pixels", "max_image_pixels", int, "largest image, width * height (default 40,000,000)"),
+    ("--max-aspect-ratio", "max_aspect_ratio", float, "largest longer / shorter image side (default 10)"),
     ("--max-iterations", "max_iterations", int, "cap on refinement steps per request (default: the bundle's)"),
     ("--inference-concurrency", "inference_concurrency", int, "requests inferring at once per worker (default 1)"),
     ("--max-queued", "max_queued", int, "requests waiting for a slot before 503 (default 2)"),

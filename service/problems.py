@@ -41,6 +41,7 @@ CODES: dict[str, tuple[int, str]] = {
     "empty_image": (422, "Empty image"),
     "invalid_image": (422, "Not a decodable image"),
     "truncated_image": (422, "Truncated image"),
+    "aspect_ratio_too_large": (422, "Image too elongated"),
     "iterations_out_of_range": (422, "Iterations out of range"),
     "unknown_scene": (422, "Unknown scene"),
     "overloaded": (503, "Server busy"),

@@ -33,6 +33,10 @@ class Settings(BaseSettings):
         default=40_000_000, ge=1, le=Image.MAX_IMAGE_PIXELS,
         description="largest decoded image, width * height (checked on the header before decoding)",
     )
+    max_aspect_ratio: float = Field(
+        default=10.0, ge=1.0, le=1000.0,
+        description="largest longer side / shorter side of an image (checked on the header before decoding)",
+    )
     max_iterations: int | None = Field(
         default=None, ge=0, description="cap on refinement steps per request, below the bundle's maximum"
     )

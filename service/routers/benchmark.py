@@ -82,7 +82,7 @@ async def benchmark(
 
         def work() -> tuple[float, list[BenchmarkCase]]:
             start = time.perf_counter()
-            image = decode_image(data, settings.max_image_pixels)
+            image = decode_image(data, settings.max_image_pixels, settings.max_aspect_ratio)
             decode_ms = (time.perf_counter() - start) * 1e3
             return decode_ms, [benchmark_case(localizer, image, n, repeats, warmup, scene) for n in counts]
 

@@ -46,7 +46,7 @@ async def localize(
 
     def work() -> tuple[LocalizationResult, float]:
         start = time.perf_counter()
-        image = decode_image(data, settings.max_image_pixels)
+        image = decode_image(data, settings.max_image_pixels, settings.max_aspect_ratio)
         decode_ms = (time.perf_counter() - start) * 1e3
         return localizer.localize(image, iterations, scene=scene, trace=trace), decode_ms
 

@@ -20,6 +20,12 @@ def _bomb_png() -> bytes:
     return buffer.getvalue()
 
 
+def _png(image: Image.Image) -> bytes:
+    buffer = io.BytesIO()
+    image.save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
 def _truncated_png() -> bytes:
     data = encode_image(np.random.default_rng(0).integers(0, 256, size=(64, 64, 3), dtype=np.uint8))
     return data[: len(data) // 2]
@@ -36,6 +42,7 @@ CASES = {
     "zero bytes": (dict(content=b"", headers=PNG), 422, "empty_image"),
     "zero-byte file part": (dict(files={"image": ("a.png", b"", "image/png")}), 422, "empty_image"),
     "decompression bomb": (dict(content=_bomb_png(), headers=PNG), 413, "image_too_large"),
+    "40000x1 pixels": (dict(content=_png(Image.new("RGB", (40000, 1))), headers=PNG), 422, "aspect_ratio_too_large"),
     "body over the limit (Content-Length)": (dict(content=b"\0" * 300_001, headers=PNG), 413, "payload_too_large"),
     "body over the limit (chunked)": (dict(content=_chunks(400_000), headers=PNG), 413, "payload_too_large"),
     "multipart over the limit": (dict(files={"image": ("a.png", b"\0" * 300_001, "image/png")}), 413,

@@ -30,7 +30,7 @@ async def test_response_schema_and_values(shared_app, localizer, sample_png):
     assert body["bundle_id"] == localizer.manifest.bundle_id
     assert body["iterations"] == 3 and body["trace"] is None
     assert body["request_id"] == r.headers["x-request-id"]
-    expected = localizer.localize(decode_image(sample_png, 10**6), iterations=3)
+    expected = localizer.localize(decode_image(sample_png, 10**6, 10.0), iterations=3)
     np.testing.assert_allclose(body["pose"]["position_m"], expected.pose.position_m, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(body["pose"]["quaternion_wxyz"], expected.pose.quaternion_wxyz, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(body["apr_pose"]["position_m"], expected.apr_pose.position_m, rtol=1e-6, atol=1e-7)
@@ -84,7 +84,7 @@ async def test_scene_override(shared_app, localizer, sample_png):
         body = (await _post(shared_app, sample_png, iterations=1, scene=name)).json()
         assert body["scene"]["name"] == name and body["scene"]["id"] == scene_id
         assert body["scene"]["source"] == "requested"
-        expected = localizer.localize(decode_image(sample_png, 10**6), iterations=1, scene=name)
+        expected = localizer.localize(decode_image(sample_png, 10**6, 10.0), iterations=1, scene=name)
         np.testing.assert_allclose(body["apr_pose"]["position_m"], expected.apr_pose.position_m, rtol=1e-6, atol=1e-7)
         np.testing.assert_allclose(body["pose"]["position_m"], expected.pose.position_m, rtol=1e-6, atol=1e-7)
         assert body["scene"]["confidence"] == pytest.approx(expected.scene_confidence, rel=1e-9)
