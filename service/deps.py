@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import hmac
+import ipaddress
 from typing import Annotated
+from urllib.parse import urlsplit
 
 from fastapi import Depends, Query, Request
 
@@ -38,17 +40,48 @@ LocalizerDep = Annotated[Localizer, Depends(get_localizer)]
 RequestIdDep = Annotated[str, Depends(get_request_id)]
 
 
+def _check_same_origin(request: Request) -> None:
+    """403 cross_origin for a browser request made by another site's page (Sec-Fetch-Site, Origin)."""
+    fetch_site = request.headers.get("sec-fetch-site")
+    if fetch_site is not None and fetch_site not in ("same-origin", "none"):
+        raise ProblemError("cross_origin", f"refused: a browser sent this request from a {fetch_site} page")
+    origin = request.headers.get("origin")
+    if origin is not None and urlsplit(origin).netloc.lower() != request.headers.get("host", "").lower():
+        raise ProblemError("cross_origin", f"refused: a browser sent this request from the page of {origin[:100]}")
+
+
+def _is_loopback_host(host: str) -> bool:
+    """Whether a Host header names loopback (localhost, 127.0.0.0/8 or ::1, any port)."""
+    try:
+        name = urlsplit(f"//{host}").hostname
+    except ValueError:
+        return False
+    if name is None:
+        return False
+    if name == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(name).is_loopback
+    except ValueError:
+        return False
+
+
 def require_benchmark_access(request: Request, settings: SettingsDep) -> None:
-    """With LARPOSE_BENCHMARK_TOKEN set, require ``Authorization: Bearer <token>``; without it,
-    allow the benchmark only when the server listens on loopback."""
+    """Refuse cross-origin browser requests. With LARPOSE_BENCHMARK_TOKEN set, require
+    ``Authorization: Bearer <token>``; without it, allow the benchmark only when the server listens
+    on loopback and the Host header names loopback (so a DNS-rebound page cannot reach it)."""
+    _check_same_origin(request)
     token = settings.benchmark_token
     if token is None:
-        if settings.is_loopback():
-            return
-        raise ProblemError(
-            "benchmark_disabled",
-            f"the server listens on {settings.host}, beyond loopback: set LARPOSE_BENCHMARK_TOKEN to enable it",
-        )
+        if not settings.is_loopback():
+            raise ProblemError(
+                "benchmark_disabled",
+                f"the server listens on {settings.host}, beyond loopback: set LARPOSE_BENCHMARK_TOKEN to enable it",
+            )
+        host = request.headers.get("host", "")
+        if not _is_loopback_host(host):
+            raise ProblemError("foreign_host", f"Host {host[:100]!r} is not this loopback server's")
+        return
     scheme, _, sent = request.headers.get("authorization", "").partition(" ")
     if scheme.lower() != "bearer" or not hmac.compare_digest(sent.strip().encode(), token.get_secret_value().encode()):
         raise ProblemError("unauthorized", "send Authorization: Bearer <LARPOSE_BENCHMARK_TOKEN>",

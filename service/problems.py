@@ -31,6 +31,8 @@ CODES: dict[str, tuple[int, str]] = {
     "bad_request": (400, "Malformed request"),
     "unauthorized": (401, "Missing or wrong bearer token"),
     "benchmark_disabled": (403, "Benchmark disabled"),
+    "cross_origin": (403, "Cross-origin request refused"),
+    "foreign_host": (403, "Host header is not this server's"),
     "not_found": (404, "Not found"),
     "method_not_allowed": (405, "Method not allowed"),
     "payload_too_large": (413, "Request body too large"),

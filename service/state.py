@@ -75,17 +75,25 @@ class ServiceState:
     def default_iterations(self) -> int:
         return min(self.localizer.manifest.default_iterations, self.max_iterations)
 
+    def _overloaded(self) -> ProblemError:
+        return ProblemError(
+            "overloaded",
+            f"all {self.gate.capacity} inference slots are taken; retry later",
+            headers={"Retry-After": str(self.settings.retry_after_s)},
+        )
+
+    def check_capacity(self) -> None:
+        """503 ``overloaded`` now if the gate is full: called before a route reads its body."""
+        if self.gate.in_use >= self.gate.capacity:
+            raise self._overloaded()
+
     async def run_inference(self, work: Callable[[], T]) -> T:
         """Run CPU-bound `work` in a worker thread behind the gate and the thread limiter.
 
         A full gate answers 503 ``overloaded`` with Retry-After at once instead of queueing.
         """
         if not self.gate.try_acquire():
-            raise ProblemError(
-                "overloaded",
-                f"all {self.gate.capacity} inference slots are taken; retry later",
-                headers={"Retry-After": str(self.settings.retry_after_s)},
-            )
+            raise self._overloaded()
         self.metrics.inference_in_use.set(self.gate.in_use)
         try:
             return await anyio.to_thread.run_sync(work, limiter=self.limiter)

@@ -26,13 +26,18 @@ _OPTIONAL_BODY = {"requestBody": {**IMAGE_BODY_OPENAPI["requestBody"], "required
                                   "description": "optional image (as for /v1/localize); default: the bundle's first sample"}}
 
 
+def _busy(retry_after_s: int) -> ProblemError:
+    return ProblemError("benchmark_busy", "another benchmark is running; retry later",
+                        headers={"Retry-After": str(retry_after_s)})
+
+
 @router.post(
     "/benchmark",
     response_model=BenchmarkResponse,
     dependencies=[BenchmarkAccess],
     openapi_extra=_OPTIONAL_BODY,
     responses=problem_responses(
-        "unauthorized", "benchmark_disabled", "payload_too_large", "unsupported_media_type", "validation_error",
+        "unauthorized", "benchmark_disabled", "cross_origin", "foreign_host", "payload_too_large", "unsupported_media_type", "validation_error",
         "invalid_image", "iterations_out_of_range", "unknown_scene", "benchmark_busy", "overloaded",
     ),
 )
@@ -54,7 +59,8 @@ async def benchmark(
     """Warm up, then run the pipeline `repeats` times per iteration count; latency statistics per stage.
 
     Needs ``Authorization: Bearer <LARPOSE_BENCHMARK_TOKEN>`` when a token is set (and a token is
-    required when the server listens beyond loopback). Shares the inference gate with /v1/localize.
+    required when the server listens beyond loopback); refuses cross-origin browser requests, and
+    without a token a Host header other than loopback's. Shares the inference gate with /v1/localize.
     """
     settings, localizer = service.settings, service.localizer
     if repeats is None:
@@ -66,26 +72,29 @@ async def benchmark(
         raise ProblemError("validation_error", f"at most {MAX_CASES} distinct iteration counts, got {len(counts)}")
     for count in counts:
         check_iterations(service, count)
+    service.check_capacity()
+    if service.benchmark_slot.value == 0:
+        raise _busy(settings.retry_after_s)
+    data = await read_image_upload(request, required=False)
+    source = "upload"
+    if data is None:
+        if not localizer.manifest.samples:
+            raise ProblemError("missing_image", "the bundle has no sample images: upload one")
+        source = localizer.manifest.samples[0].file
+        data = (localizer.bundle_dir / source).read_bytes()
+
+    def work() -> tuple[float, list[BenchmarkCase]]:
+        start = time.perf_counter()
+        image = decode_image(data, settings.max_image_pixels, settings.max_aspect_ratio)
+        decode_ms = (time.perf_counter() - start) * 1e3
+        return decode_ms, [benchmark_case(localizer, image, n, repeats, warmup, scene) for n in counts]
+
+    # The slot is taken only once the body is in: a slow upload cannot lock other benchmarks out.
     try:
         service.benchmark_slot.acquire_nowait()
     except anyio.WouldBlock:
-        raise ProblemError("benchmark_busy", "another benchmark is running; retry later",
-                           headers={"Retry-After": str(settings.retry_after_s)}) from None
+        raise _busy(settings.retry_after_s) from None
     try:
-        data = await read_image_upload(request, required=False)
-        source = "upload"
-        if data is None:
-            if not localizer.manifest.samples:
-                raise ProblemError("missing_image", "the bundle has no sample images: upload one")
-            source = localizer.manifest.samples[0].file
-            data = (localizer.bundle_dir / source).read_bytes()
-
-        def work() -> tuple[float, list[BenchmarkCase]]:
-            start = time.perf_counter()
-            image = decode_image(data, settings.max_image_pixels, settings.max_aspect_ratio)
-            decode_ms = (time.perf_counter() - start) * 1e3
-            return decode_ms, [benchmark_case(localizer, image, n, repeats, warmup, scene) for n in counts]
-
         decode_ms, cases = await service.run_inference(work)
     finally:
         service.benchmark_slot.release()

@@ -41,6 +41,7 @@ async def localize(
     The pose is camera-to-world: position_m is the camera centre in the scene's world frame
     (metres), quaternion_wxyz the camera-to-world rotation, w first.
     """
+    service.check_capacity()
     data = await read_image_upload(request)
     settings, localizer = service.settings, service.localizer
 

@@ -2,6 +2,8 @@
 
 import json
 
+import anyio
+
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -178,3 +180,73 @@ async def test_settings_reach_the_sessions(tiny_bundle):
         r = await app.client.post("/v1/localize", params={"iterations": 2}, content=b"x", headers=PNG)
         assert r.json()["detail"] == "iterations must be between 0 and 1, got 2"
         assert json.loads((await app.client.get("/v1/model")).text)["max_iterations"] == 5  # the manifest's own
+
+
+@pytest.mark.parametrize(
+    ("headers", "code"),
+    [({"origin": "http://evil.example"}, "cross_origin"), ({"origin": "null"}, "cross_origin"),
+     ({"sec-fetch-site": "cross-site"}, "cross_origin"), ({"sec-fetch-site": "same-site"}, "cross_origin"),
+     ({"host": "evil.example"}, "foreign_host"), ({"host": "rebound.example:8000"}, "foreign_host")],
+)
+async def test_benchmark_refuses_other_sites(shared_app, headers, code):
+    r = await shared_app.client.post("/v1/benchmark", params={"repeats": 1, "warmup": 0}, headers=headers)
+    assert (r.status_code, r.json()["code"]) == (403, code)
+
+
+@pytest.mark.parametrize("headers", [{"origin": "http://127.0.0.1"}, {"sec-fetch-site": "same-origin"},
+                                     {"sec-fetch-site": "none"}, {"host": "localhost:8000"}, {"host": "[::1]:8000"}])
+async def test_benchmark_allows_its_own_pages_and_loopback_names(shared_app, headers):
+    r = await shared_app.client.post("/v1/benchmark", params={"repeats": 1, "warmup": 0, "iterations": 0},
+                                     headers=headers)
+    assert r.status_code == 200, r.text
+
+
+async def test_cross_origin_refused_with_a_token_too(tiny_bundle):
+    async with running_app(make_settings(tiny_bundle, warmup_runs=0, benchmark_token="s3cret", host="0.0.0.0")) as app:
+        r = await app.client.post("/v1/benchmark", params={"repeats": 1},
+                                  headers={"authorization": "Bearer s3cret", "origin": "http://evil.example"})
+    assert (r.status_code, r.json()["code"]) == (403, "cross_origin")
+
+
+async def _trickle(started: anyio.Event, finish: anyio.Event, data: bytes):
+    """A request body that sends its first byte, then waits for `finish` before the rest."""
+    yield data[:1]
+    started.set()
+    await finish.wait()
+    yield data[1:]
+
+
+async def test_benchmark_slot_is_taken_after_the_body(shared_app, sample_png):
+    started, finish = anyio.Event(), anyio.Event()
+    params = {"repeats": 1, "warmup": 0, "iterations": 0}
+    results = {}
+
+    async def slow_upload():
+        results["slow"] = await shared_app.client.post("/v1/benchmark", params=params, headers=PNG,
+                                                       content=_trickle(started, finish, sample_png))
+
+    with anyio.fail_after(60):
+        async with anyio.create_task_group() as tg:
+            tg.start_soon(slow_upload)
+            await started.wait()
+            other = await shared_app.client.post("/v1/benchmark", params=params)
+            finish.set()
+    assert other.status_code == 200, other.text  # not 503 benchmark_busy while the upload trickles
+    assert results["slow"].status_code == 200, results["slow"].text
+
+
+async def test_full_gate_answers_before_reading_the_body(shared_app, sample_png):
+    gate = shared_app.service.gate
+    started, finish = anyio.Event(), anyio.Event()
+    taken = 0
+    while gate.try_acquire():
+        taken += 1
+    try:
+        with anyio.fail_after(30):
+            r = await shared_app.client.post("/v1/localize", headers=PNG, content=_trickle(started, finish, sample_png))
+    finally:
+        for _ in range(taken):
+            gate.release()
+        finish.set()
+    assert (r.status_code, r.json()["code"]) == (503, "overloaded")
+    assert not started.is_set()  # the body was never read
