@@ -66,6 +66,15 @@ def _is_loopback_host(host: str) -> bool:
         return False
 
 
+def has_token(request: Request, settings: Settings) -> bool:
+    """Whether the request carries ``Authorization: Bearer <LARPOSE_BENCHMARK_TOKEN>`` (False without a token)."""
+    token = settings.benchmark_token
+    if token is None:
+        return False
+    scheme, _, sent = request.headers.get("authorization", "").partition(" ")
+    return scheme.lower() == "bearer" and hmac.compare_digest(sent.strip().encode(), token.get_secret_value().encode())
+
+
 def require_benchmark_access(request: Request, settings: SettingsDep) -> None:
     """Refuse cross-origin browser requests. With LARPOSE_BENCHMARK_TOKEN set, require
     ``Authorization: Bearer <token>``; without it, allow the benchmark only when the server listens
@@ -82,8 +91,7 @@ def require_benchmark_access(request: Request, settings: SettingsDep) -> None:
         if not _is_loopback_host(host):
             raise ProblemError("foreign_host", f"Host {host[:100]!r} is not this loopback server's")
         return
-    scheme, _, sent = request.headers.get("authorization", "").partition(" ")
-    if scheme.lower() != "bearer" or not hmac.compare_digest(sent.strip().encode(), token.get_secret_value().encode()):
+    if not has_token(request, settings):
         raise ProblemError("unauthorized", "send Authorization: Bearer <LARPOSE_BENCHMARK_TOKEN>",
                            headers={"WWW-Authenticate": "Bearer"})
 

@@ -11,6 +11,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from larpose.bundle import BundleManifest
 from service.pipeline import LocalizationResult, Pose, RefineStep
 from service.telemetry import MemoryUsage
 
@@ -160,3 +161,22 @@ class BenchmarkResponse(_Out):
     onnxruntime_version: str
     cases: list[BenchmarkCaseOut]
     memory: MemoryOut
+
+
+class SampleOut(_Out):
+    file: str = Field(description="image path relative to the bundle, e.g. 'samples/aisle-000.png'")
+    scene: str = Field(description="scene name, one of scenes")
+    t: tuple[float, float, float] | None = Field(
+        default=None, description="ground-truth camera centre, world frame, metres; null unless details are shown"
+    )
+    q: tuple[float, float, float, float] | None = Field(
+        default=None, description="ground-truth camera-to-world rotation, w first; null unless details are shown"
+    )
+
+
+class ModelOut(BundleManifest):
+    """The served bundle's manifest as ``GET /v1/model`` shows it: never a path of the machine that
+    built it; package versions and the samples' ground truth only with details."""
+
+    versions: dict[str, str] = Field(description="package versions used for training and export; {} unless details")
+    samples: list[SampleOut] = Field(default_factory=list, description="sample test images")

@@ -50,6 +50,11 @@ class Settings(BaseSettings):
         default=None,
         description="bearer token for POST /v1/benchmark; required when listening beyond loopback",
     )
+    model_details: bool = Field(
+        default=False,
+        description="show package versions and the samples' ground truth on GET /v1/model to every client "
+        "(else only to requests with the benchmark token)",
+    )
     benchmark_max_repeats: int = Field(default=200, ge=1, description="largest repeats per benchmark call")
 
     def intra_op_threads(self) -> int:

@@ -2,25 +2,46 @@
 
 from __future__ import annotations
 
+from pathlib import PurePosixPath, PureWindowsPath
 from typing import Any
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 
 import larpose
-from larpose.bundle import BundleManifest
-from service.deps import ServiceDep
+from service.deps import ServiceDep, has_token
 from service.problems import ProblemError, problem_responses
+from service.schemas import ModelOut
 
 router = APIRouter(tags=["model"])
 MODEL_NAME = "larpose"
 """The model's name on the OIP v2 routes (/v2/models/larpose)."""
 
 
-@router.get("/v1/model", response_model=BundleManifest)
-async def model_manifest(service: ServiceDep) -> BundleManifest:
+def _is_machine_path(value: Any) -> bool:
+    return isinstance(value, str) and (PurePosixPath(value).is_absolute() or bool(PureWindowsPath(value).drive))
+
+
+def _without_machine_paths(value: Any) -> Any:
+    """`value` (JSON data) with every dict entry whose value is an absolute path left out."""
+    if isinstance(value, dict):
+        return {k: _without_machine_paths(v) for k, v in value.items() if not _is_machine_path(v)}
+    if isinstance(value, list):
+        return [_without_machine_paths(v) for v in value if not _is_machine_path(v)]
+    return value
+
+
+@router.get("/v1/model", response_model=ModelOut)
+async def model_manifest(request: Request, service: ServiceDep) -> ModelOut:
     """The served bundle's manifest: scenes, preprocessing, graphs and checksums, iteration limits,
-    training configs, dataset hash, versions and measured metrics."""
-    return service.localizer.manifest
+    training configs, dataset hash and measured metrics, without the build machine's paths.
+    Package versions and the samples' ground truth only with LARPOSE_MODEL_DETAILS or the
+    benchmark token (``Authorization: Bearer``)."""
+    settings = service.settings
+    data = _without_machine_paths(service.localizer.manifest.model_dump(mode="json"))
+    if not (settings.model_details or has_token(request, settings)):
+        data["versions"] = {}
+        data["samples"] = [{"file": s["file"], "scene": s["scene"]} for s in data["samples"]]
+    return ModelOut.model_validate(data)
 
 
 @router.get("/v2")

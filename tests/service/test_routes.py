@@ -8,6 +8,7 @@ import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from larpose.bundle import BundleManifest
+from service.settings import DEFAULT_BUNDLE_DIR
 from tests.service.conftest import make_settings, running_app
 
 pytestmark = pytest.mark.anyio
@@ -47,9 +48,11 @@ async def test_not_ready_answers_503(shared_app):
 async def test_model_routes(shared_app, tiny_bundle):
     c = shared_app.client
     manifest = (await c.get("/v1/model")).json()
-    assert BundleManifest.model_validate(manifest) == BundleManifest.model_validate_json(
-        (tiny_bundle / "manifest.json").read_text()
-    )
+    stored = BundleManifest.model_validate_json((tiny_bundle / "manifest.json").read_text())
+    assert manifest["versions"] == {} and stored.versions  # no exact versions without details
+    assert manifest["samples"] == [{"file": s.file, "scene": s.scene, "t": None, "q": None} for s in stored.samples]
+    assert {k: v for k, v in manifest.items() if k not in ("versions", "samples")} == \
+        stored.model_dump(mode="json", exclude={"versions", "samples"})
     server = (await c.get("/v2")).json()
     assert server["name"] == "larpose" and server["extensions"] == []
     model = (await c.get("/v2/models/larpose")).json()
@@ -250,3 +253,28 @@ async def test_full_gate_answers_before_reading_the_body(shared_app, sample_png)
         finish.set()
     assert (r.status_code, r.json()["code"]) == (503, "overloaded")
     assert not started.is_set()  # the body was never read
+
+
+def _strings(value):
+    if isinstance(value, dict):
+        return [s for v in value.values() for s in _strings(v)]
+    if isinstance(value, list):
+        return [s for v in value for s in _strings(v)]
+    return [value] if isinstance(value, str) else []
+
+
+@pytest.mark.parametrize("details", ["setting", "token"])
+async def test_model_details_without_machine_paths(details):
+    # The committed bundle's metrics name the build machine's dataset folder.
+    stored = BundleManifest.model_validate_json((DEFAULT_BUNDLE_DIR / "manifest.json").read_text())
+    assert any(s.startswith("/") for s in _strings(stored.model_dump(mode="json")))
+    extra = {"model_details": True} if details == "setting" else {"benchmark_token": "s3cret"}
+    async with running_app(make_settings(DEFAULT_BUNDLE_DIR, warmup_runs=0, **extra)) as app:
+        public = (await app.client.get("/v1/model")).json()
+        shown = (await app.client.get("/v1/model", headers={"authorization": "Bearer s3cret"})).json()
+    for manifest in (public, shown):
+        assert not [s for s in _strings(manifest) if s.startswith("/")]
+    assert shown["versions"] == stored.versions
+    assert [(s["t"], s["q"]) for s in shown["samples"]] == [(list(s.t), list(s.q)) for s in stored.samples]
+    if details == "token":
+        assert public["versions"] == {} and all(s["t"] is None for s in public["samples"])
