@@ -3,6 +3,9 @@
 #   docker run --rm -p 8000:8000 larpose
 # The committed bundle (service/default_bundle) is served unless LARPOSE_BUNDLE_DIR points elsewhere
 # (mount one with -v /path/to/bundle:/bundle:ro -e LARPOSE_BUNDLE_DIR=/bundle).
+# It listens on 0.0.0.0, as a container must for -p to reach it; so /v1/benchmark stays off until
+# LARPOSE_BENCHMARK_TOKEN is set. Publish on the host's loopback (-p 127.0.0.1:8000:8000) unless
+# other machines should reach it.
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \

@@ -11,8 +11,11 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import importlib.util
 import os
+import signal
+import sys
 from pathlib import Path
 
 from larpose.errors import MissingExtraError
@@ -25,6 +28,11 @@ _FLAGS = (
     ("--workers", "workers", int, "uvicorn worker processes (default 1)"),
     ("--threads", "threads", int, "onnxruntime intra-op threads per session (default: physical cores // workers)"),
     ("--max-body-bytes", "max_body_bytes", int, "largest request body in bytes (default 10 MiB)"),
+    ("--header-timeout", "header_timeout_s", float, "seconds for a request's line and headers (default 10)"),
+    ("--body-timeout", "body_timeout_s", float, "seconds for a request's whole body (default 30)"),
+    ("--keep-alive-timeout", "keep_alive_timeout_s", int, "seconds an idle keep-alive connection stays (default 5)"),
+    ("--max-connections", "max_connections", int, "open connections per worker before 503 (default 64)"),
+    ("--shutdown-timeout", "shutdown_timeout_s", int, "seconds to drain on SIGTERM (default 30)"),
     ("--max-image-pixels", "max_image_pixels", int, "largest image, width * height (default 40,000,000)"),
     ("--max-aspect-ratio", "max_aspect_ratio", float, "largest longer / shorter image side (default 10)"),
     ("--max-iterations", "max_iterations", int, "cap on refinement steps per request (default: the bundle's)"),
@@ -58,6 +66,7 @@ def _serve(args: argparse.Namespace) -> int:
     from uvicorn.config import LOGGING_CONFIG
 
     from larpose.bundle import load_manifest
+    from service.protocol import HeaderTimeoutH11Protocol
     from service.settings import Settings
 
     overrides = {field: getattr(args, field) for _, field, _, _ in _FLAGS if getattr(args, field) is not None}
@@ -70,6 +79,8 @@ def _serve(args: argparse.Namespace) -> int:
     # uvicorn configures logging in every worker; route the service's own loggers through it too.
     log_config = copy.deepcopy(LOGGING_CONFIG)
     log_config["loggers"]["service"] = {"handlers": ["default"], "level": args.log_level.upper(), "propagate": False}
+    # uvicorn drains, then re-raises the SIGTERM it caught: exit 0 after that clean drain, not 143.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     uvicorn.run(
         "service.app:create_app_from_env",
         factory=True,
@@ -78,6 +89,9 @@ def _serve(args: argparse.Namespace) -> int:
         workers=settings.workers,
         log_level=args.log_level,
         log_config=log_config,
-        timeout_graceful_shutdown=30,
+        http=functools.partial(HeaderTimeoutH11Protocol, header_timeout_s=settings.header_timeout_s),
+        timeout_keep_alive=settings.keep_alive_timeout_s,
+        limit_concurrency=settings.max_connections,
+        timeout_graceful_shutdown=settings.shutdown_timeout_s,
     )
     return 0

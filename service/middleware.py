@@ -9,6 +9,7 @@ from __future__ import annotations
 import re
 import uuid
 
+import anyio
 from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -85,17 +86,23 @@ class _BodyTooLarge(Exception):
     pass
 
 
+class _BodyTimeout(Exception):
+    pass
+
+
 class BodySizeLimitMiddleware:
-    """Answer 413 ``payload_too_large`` for bodies above `max_body_bytes`.
+    """Answer 413 ``payload_too_large`` for bodies above `max_body_bytes` and 408
+    ``request_timeout`` (then close) for bodies not complete `body_timeout_s` after the request began.
 
     A Content-Length above the limit is refused before the app runs; otherwise bytes are counted
-    as the app receives them (chunked uploads too), and the first chunk past the limit aborts the
-    request. FastAPI and uvicorn have no body limit of their own.
+    as the app receives them (chunked uploads too), and the first chunk past the limit, or a
+    receive past the deadline, aborts the request. FastAPI and uvicorn have neither limit.
     """
 
-    def __init__(self, app: ASGIApp, max_body_bytes: int):
+    def __init__(self, app: ASGIApp, max_body_bytes: int, body_timeout_s: float):
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.body_timeout_s = body_timeout_s
 
     def _too_large(self, scope: Scope, size: str) -> Response:
         return problem_response(
@@ -110,16 +117,25 @@ class BodySizeLimitMiddleware:
         if declared is not None and declared.isdigit() and int(declared) > self.max_body_bytes:
             await self._too_large(scope, declared)(scope, receive, send)
             return
+        deadline = anyio.current_time() + self.body_timeout_s
         received = 0
+        body_done = False
         started = False
 
         async def counting_receive() -> Message:
-            nonlocal received
-            message = await receive()
+            nonlocal received, body_done
+            if body_done:
+                return await receive()
+            try:
+                with anyio.fail_after(max(0.0, deadline - anyio.current_time())):
+                    message = await receive()
+            except TimeoutError:
+                raise _BodyTimeout from None
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > self.max_body_bytes:
                     raise _BodyTooLarge
+                body_done = not message.get("more_body", False)
             return message
 
         async def tracking_send(message: Message) -> None:
@@ -134,3 +150,10 @@ class BodySizeLimitMiddleware:
             if started:
                 raise
             await self._too_large(scope, f"more than {self.max_body_bytes}")(scope, receive, send)
+        except _BodyTimeout:
+            if started:
+                raise
+            response = problem_response(scope, "request_timeout",
+                                        f"the request body did not arrive within {self.body_timeout_s:g} s",
+                                        headers={"Connection": "close"})
+            await response(scope, receive, send)

@@ -37,6 +37,7 @@ CODES: dict[str, tuple[int, str]] = {
     "method_not_allowed": (405, "Method not allowed"),
     "payload_too_large": (413, "Request body too large"),
     "image_too_large": (413, "Image dimensions too large"),
+    "request_timeout": (408, "Request not received in time"),
     "unsupported_media_type": (415, "Unsupported media type"),
     "validation_error": (422, "Invalid request parameters"),
     "missing_image": (422, "No image in the request"),
@@ -53,7 +54,7 @@ CODES: dict[str, tuple[int, str]] = {
 }
 """code -> (HTTP status, title): the API's error table."""
 
-_HTTP_CODES = {400: "bad_request", 401: "unauthorized", 404: "not_found", 405: "method_not_allowed",
+_HTTP_CODES = {400: "bad_request", 401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 408: "request_timeout",
                413: "payload_too_large", 415: "unsupported_media_type"}
 
 
@@ -97,6 +98,18 @@ def request_id_of(scope: Scope) -> str:
     return scope.get("state", {}).get("request_id", "")
 
 
+def problem_document(
+    code: str, detail: str, instance: str, request_id: str, status: int | None = None,
+    errors: list[dict[str, Any]] | None = None,
+) -> dict[str, Any]:
+    """The problem+json body for `code` (status from CODES unless given)."""
+    default_status, title = CODES.get(code, (status or 500, HTTPStatus(status or 500).phrase))
+    return Problem(
+        type=f"urn:larpose:problem:{code}", title=title, status=status or default_status, detail=detail,
+        instance=instance, code=code, request_id=request_id, error=detail, errors=errors,
+    ).model_dump(exclude_none=True)
+
+
 def problem_response(
     scope: Scope,
     code: str,
@@ -106,20 +119,11 @@ def problem_response(
     errors: list[dict[str, Any]] | None = None,
 ) -> JSONResponse:
     """The problem+json answer for `code`; counts it in the app's rejection metric."""
-    default_status, title = CODES.get(code, (status or 500, HTTPStatus(status or 500).phrase))
-    status = status or default_status
-    request_id = request_id_of(scope)
-    body = Problem(
-        type=f"urn:larpose:problem:{code}", title=title, status=status, detail=detail,
-        instance=scope.get("path", ""), code=code, request_id=request_id, error=detail, errors=errors,
-    )
+    body = problem_document(code, detail, scope.get("path", ""), request_id_of(scope), status, errors)
     service = scope.get("state", {}).get("service")
     if service is not None:
         service.metrics.rejections.labels(code).inc()
-    return JSONResponse(
-        body.model_dump(exclude_none=True), status_code=status, headers=dict(headers or {}),
-        media_type=PROBLEM_MEDIA_TYPE,
-    )
+    return JSONResponse(body, status_code=body["status"], headers=dict(headers or {}), media_type=PROBLEM_MEDIA_TYPE)
 
 
 def _validation_errors(exc: RequestValidationError) -> list[dict[str, Any]]:

@@ -29,6 +29,17 @@ class Settings(BaseSettings):
         description="onnxruntime intra-op threads per session; default physical cores // workers",
     )
     max_body_bytes: int = Field(default=10 * 1024 * 1024, ge=1, description="largest request body, bytes")
+    header_timeout_s: float = Field(
+        default=10.0, gt=0, description="seconds for a request's line and headers, from connecting or the last answer"
+    )
+    body_timeout_s: float = Field(default=30.0, gt=0, description="seconds for a request's whole body (408 after)")
+    keep_alive_timeout_s: int = Field(default=5, ge=1, description="seconds an idle keep-alive connection stays open")
+    max_connections: int = Field(
+        default=64, ge=1, description="open connections (and tasks) per worker; beyond that uvicorn answers 503"
+    )
+    shutdown_timeout_s: int = Field(
+        default=30, ge=0, description="seconds to drain requests in flight on SIGTERM before cancelling them"
+    )
     max_image_pixels: int = Field(
         default=40_000_000, ge=1, le=Image.MAX_IMAGE_PIXELS,
         description="largest decoded image, width * height (checked on the header before decoding)",

@@ -2,11 +2,12 @@
 
 import io
 
+import anyio
 import numpy as np
 import pytest
 from PIL import Image
 
-from tests.service.conftest import encode_image
+from tests.service.conftest import encode_image, make_settings, running_app
 
 pytestmark = pytest.mark.anyio
 
@@ -121,3 +122,22 @@ async def test_gate_full_answers_503_at_once(shared_app, sample_png):
     r = await shared_app.client.post("/v1/localize", content=sample_png, headers=PNG)
     assert r.status_code == 200
     assert gate.in_use == 0
+
+
+async def test_body_not_complete_in_time_answers_408(tiny_bundle, sample_png):
+    finish = anyio.Event()
+
+    async def stalled():
+        yield sample_png[:50]
+        await finish.wait()
+
+    async with running_app(make_settings(tiny_bundle, warmup_runs=0, body_timeout_s=0.5)) as app:
+        try:
+            with anyio.fail_after(30):
+                r = await app.client.post("/v1/localize", headers=PNG, content=stalled())
+        finally:
+            finish.set()
+        assert (r.status_code, r.json()["code"], r.headers["connection"]) == (408, "request_timeout", "close")
+        assert r.headers["content-type"] == "application/problem+json"
+        ok = await app.client.post("/v1/localize", params={"iterations": 0}, content=sample_png, headers=PNG)
+        assert ok.status_code == 200

@@ -1,7 +1,9 @@
 """Out of process: the service never imports torch, and a real `larpose serve` answers on loopback."""
 
+import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
@@ -52,12 +54,25 @@ def test_serve_refuses_a_missing_bundle(tmp_path):
     assert run.stderr.strip() == f"larpose: error: {missing}: bundle folder does not exist"
 
 
+def _raw_exchange(port: int, data: bytes) -> tuple[bytes, bytes]:
+    """Send `data` on a fresh connection, then read until the server closes it: (status line, body)."""
+    with socket.create_connection(("127.0.0.1", port), timeout=30) as sock:
+        sock.sendall(data)
+        answer = b""
+        while chunk := sock.recv(65536):
+            answer += chunk
+    head, _, body = answer.partition(b"\r\n\r\n")
+    assert b"content-type: application/problem+json" in head.lower(), answer
+    return head.split(b"\r\n")[0], body
+
+
 def test_real_server(tiny_bundle, sample_png):
     port = free_port()
     base = f"http://127.0.0.1:{port}"
     server = subprocess.Popen(
         [sys.executable, "-m", "larpose.cli", "serve", "--bundle", str(tiny_bundle), "--port", str(port),
-         "--threads", "1", "--warmup-runs", "1", "--max-body-bytes", "100000"],
+         "--threads", "1", "--warmup-runs", "1", "--max-body-bytes", "100000", "--header-timeout", "1",
+         "--body-timeout", "1", "--shutdown-timeout", "5"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_clean_env(),
     )
     try:
@@ -85,6 +100,16 @@ def test_real_server(tiny_bundle, sample_png):
                              timeout=30)
         assert (too_big.status_code, too_big.json()["code"]) == (413, "payload_too_large")
 
+        # Slow headers, a body shorter than its Content-Length, a malformed Content-Length: problem
+        # documents, then the connection closes (the reads above end only on close).
+        line, body = _raw_exchange(port, b"POST /v1/localize HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+        assert (line, json.loads(body)["code"]) == (b"HTTP/1.1 408 Request Timeout", "request_timeout")
+        line, body = _raw_exchange(port, b"POST /v1/localize HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: image/png"
+                                         b"\r\nContent-Length: 100000\r\n\r\n" + b"\0" * 50)
+        assert (line[:12], json.loads(body)["code"]) == (b"HTTP/1.1 408", "request_timeout")
+        line, body = _raw_exchange(port, b"POST /v1/localize HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: x\r\n\r\n")
+        assert (line, json.loads(body)["code"]) == (b"HTTP/1.1 400 Bad Request", "bad_request")
+
         metrics = httpx.get(f"{base}/metrics", timeout=10).text
         assert 'larpose_http_requests_total{method="POST",route="/v1/localize",status="200"} 1.0' in metrics
         assert httpx.get(f"{base}/v2/health/live", timeout=10).status_code == 200
@@ -95,6 +120,6 @@ def test_real_server(tiny_bundle, sample_png):
         except subprocess.TimeoutExpired:
             server.kill()
             log, _ = server.communicate()
-    # uvicorn shuts down gracefully, then re-raises the captured SIGTERM.
-    assert server.returncode in (0, -signal.SIGTERM), log
+    assert server.returncode == 0, log  # a clean drain exits 0, not 143
+    assert "Traceback" not in log, log
     assert "Application shutdown complete." in log
