@@ -17,13 +17,14 @@ import anyio
 from fastapi import FastAPI
 
 import larpose
+from larpose.bundle import load_manifest
 from larpose.errors import LarposeError
 from service.middleware import BodySizeLimitMiddleware, MetricsMiddleware, RequestIdMiddleware
 from service.pipeline import Localizer
 from service.problems import install_problem_handlers
 from service.routers import benchmark, health, localize, metrics, model
 from service.settings import Settings
-from service.state import InferenceGate, ServiceState
+from service.state import InferenceGate, ServiceState, max_iterations
 from service.telemetry import ServiceMetrics
 
 log = logging.getLogger(__name__)
@@ -83,7 +84,46 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(RequestIdMiddleware)
     for router in (localize.router, benchmark.router, health.router, model.router, metrics.router):
         app.include_router(router)
+    _bounds_in_openapi(app, settings)
     return app
+
+
+def _integers(schema: dict[str, Any]) -> list[dict[str, Any]]:
+    """The integer (sub)schemas of a parameter schema (itself, anyOf members, array items)."""
+    if schema.get("type") == "integer":
+        return [schema]
+    parts = [*schema.get("anyOf", ()), *([schema["items"]] if "items" in schema else [])]
+    return [found for part in parts for found in _integers(part)]
+
+
+def _bounds_in_openapi(app: FastAPI, settings: Settings) -> None:
+    """Put the served bundle's limits into the OpenAPI schema, so a schema-valid request is accepted:
+    ``scene`` lists the scene names, ``iterations`` and ``repeats`` get their maxima, the benchmark's
+    ``iterations`` list at most MAX_CASES items.
+
+    The schema is served after the lifespan validated the bundle; reading the manifest then costs
+    one small JSON file per /openapi.json request.
+    """
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        schema = generate()  # FastAPI's, cached until the routes change
+        manifest = load_manifest(settings.bundle_dir, verify=False)
+        maxima = {"iterations": max_iterations(settings, manifest), "repeats": settings.benchmark_max_repeats}
+        for operation in (op for path in schema["paths"].values() for op in path.values()):
+            for parameter in operation.get("parameters", []):
+                name, value = parameter["name"], parameter["schema"]
+                if parameter["in"] != "query":
+                    continue
+                if name == "scene":
+                    parameter["schema"] = {"type": "string", "enum": manifest.scenes, "title": "Scene"}
+                for integer in _integers(value) if name in maxima else ():
+                    integer["maximum"] = maxima[name]
+                for array in (part for part in value.get("anyOf", ()) if part.get("type") == "array"):
+                    array["maxItems"] = benchmark.MAX_CASES
+        return schema
+
+    app.openapi = openapi
 
 
 def create_app_from_env() -> FastAPI:

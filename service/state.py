@@ -9,12 +9,19 @@ from typing import TypeVar
 
 import anyio
 
+from larpose.bundle import BundleManifest
 from service.pipeline import Localizer
 from service.problems import ProblemError
 from service.settings import Settings
 from service.telemetry import ServiceMetrics
 
 T = TypeVar("T")
+
+
+def max_iterations(settings: Settings, manifest: BundleManifest) -> int:
+    """The bundle's maximum refinement steps, lowered by ``Settings.max_iterations`` when set."""
+    cap = settings.max_iterations
+    return manifest.max_iterations if cap is None else min(cap, manifest.max_iterations)
 
 
 class InferenceGate:
@@ -66,10 +73,7 @@ class ServiceState:
 
     @property
     def max_iterations(self) -> int:
-        """The bundle's maximum, lowered by ``Settings.max_iterations`` when set."""
-        cap = self.settings.max_iterations
-        bundle_max = self.localizer.manifest.max_iterations
-        return bundle_max if cap is None else min(cap, bundle_max)
+        return max_iterations(self.settings, self.localizer.manifest)
 
     @property
     def default_iterations(self) -> int:
