@@ -141,3 +141,28 @@ async def test_body_not_complete_in_time_answers_408(tiny_bundle, sample_png):
         assert r.headers["content-type"] == "application/problem+json"
         ok = await app.client.post("/v1/localize", params={"iterations": 0}, content=sample_png, headers=PNG)
         assert ok.status_code == 200
+
+
+def _mutated(data: bytes, seed: int) -> bytes:
+    """`data` with 1-8 random bytes overwritten (seeded)."""
+    rng = np.random.default_rng(seed)
+    out = bytearray(data)
+    for at in rng.integers(0, len(out), size=int(rng.integers(1, 9))):
+        out[at] = int(rng.integers(0, 256))
+    return bytes(out)
+
+
+@pytest.mark.parametrize("seed", range(12))
+async def test_mutated_images_answer_200_or_a_problem(shared_app, sample_png, seed):
+    r = await shared_app.client.post("/v1/localize", params={"iterations": 0}, content=_mutated(sample_png, seed),
+                                     headers=PNG)
+    assert r.status_code == 200 or (r.status_code in (413, 422)
+                                    and r.headers["content-type"] == "application/problem+json"), r.text
+    ok = await shared_app.client.post("/v1/localize", params={"iterations": 0}, content=sample_png, headers=PNG)
+    assert ok.status_code == 200
+
+
+async def test_large_sixteen_bit_png_is_served(shared_app, sample_png):
+    r = await shared_app.client.post("/v1/localize", params={"iterations": 0}, headers=PNG,
+                                     content=_png(Image.fromarray(np.full((900, 1100), 40000, dtype=np.uint16))))
+    assert r.status_code == 200, r.text
