@@ -9,12 +9,19 @@ from typing import TypeVar
 
 import anyio
 
+from larpose.bundle import BundleManifest
 from service.pipeline import Localizer
 from service.problems import ProblemError
 from service.settings import Settings
 from service.telemetry import ServiceMetrics
 
 T = TypeVar("T")
+
+
+def max_iterations(settings: Settings, manifest: BundleManifest) -> int:
+    """The bundle's maximum refinement steps, lowered by ``Settings.max_iterations`` when set."""
+    cap = settings.max_iterations
+    return manifest.max_iterations if cap is None else min(cap, manifest.max_iterations)
 
 
 class InferenceGate:
@@ -66,14 +73,23 @@ class ServiceState:
 
     @property
     def max_iterations(self) -> int:
-        """The bundle's maximum, lowered by ``Settings.max_iterations`` when set."""
-        cap = self.settings.max_iterations
-        bundle_max = self.localizer.manifest.max_iterations
-        return bundle_max if cap is None else min(cap, bundle_max)
+        return max_iterations(self.settings, self.localizer.manifest)
 
     @property
     def default_iterations(self) -> int:
         return min(self.localizer.manifest.default_iterations, self.max_iterations)
+
+    def _overloaded(self) -> ProblemError:
+        return ProblemError(
+            "overloaded",
+            f"all {self.gate.capacity} inference slots are taken; retry later",
+            headers={"Retry-After": str(self.settings.retry_after_s)},
+        )
+
+    def check_capacity(self) -> None:
+        """503 ``overloaded`` now if the gate is full: called before a route reads its body."""
+        if self.gate.in_use >= self.gate.capacity:
+            raise self._overloaded()
 
     async def run_inference(self, work: Callable[[], T]) -> T:
         """Run CPU-bound `work` in a worker thread behind the gate and the thread limiter.
@@ -81,11 +97,7 @@ class ServiceState:
         A full gate answers 503 ``overloaded`` with Retry-After at once instead of queueing.
         """
         if not self.gate.try_acquire():
-            raise ProblemError(
-                "overloaded",
-                f"all {self.gate.capacity} inference slots are taken; retry later",
-                headers={"Retry-After": str(self.settings.retry_after_s)},
-            )
+            raise self._overloaded()
         self.metrics.inference_in_use.set(self.gate.in_use)
         try:
             return await anyio.to_thread.run_sync(work, limiter=self.limiter)

@@ -41,12 +41,13 @@ async def localize(
     The pose is camera-to-world: position_m is the camera centre in the scene's world frame
     (metres), quaternion_wxyz the camera-to-world rotation, w first.
     """
+    service.check_capacity()
     data = await read_image_upload(request)
     settings, localizer = service.settings, service.localizer
 
     def work() -> tuple[LocalizationResult, float]:
         start = time.perf_counter()
-        image = decode_image(data, settings.max_image_pixels)
+        image = decode_image(data, settings.max_image_pixels, settings.max_aspect_ratio)
         decode_ms = (time.perf_counter() - start) * 1e3
         return localizer.localize(image, iterations, scene=scene, trace=trace), decode_ms
 

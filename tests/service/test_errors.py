@@ -2,11 +2,12 @@
 
 import io
 
+import anyio
 import numpy as np
 import pytest
 from PIL import Image
 
-from tests.service.conftest import encode_image
+from tests.service.conftest import encode_image, make_settings, running_app
 
 pytestmark = pytest.mark.anyio
 
@@ -17,6 +18,12 @@ def _bomb_png() -> bytes:
     """2000 x 1000 pixels (above the test cap of 1 MP) in a few hundred bytes."""
     buffer = io.BytesIO()
     Image.new("1", (2000, 1000)).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def _png(image: Image.Image) -> bytes:
+    buffer = io.BytesIO()
+    image.save(buffer, format="PNG")
     return buffer.getvalue()
 
 
@@ -36,6 +43,7 @@ CASES = {
     "zero bytes": (dict(content=b"", headers=PNG), 422, "empty_image"),
     "zero-byte file part": (dict(files={"image": ("a.png", b"", "image/png")}), 422, "empty_image"),
     "decompression bomb": (dict(content=_bomb_png(), headers=PNG), 413, "image_too_large"),
+    "40000x1 pixels": (dict(content=_png(Image.new("RGB", (40000, 1))), headers=PNG), 422, "aspect_ratio_too_large"),
     "body over the limit (Content-Length)": (dict(content=b"\0" * 300_001, headers=PNG), 413, "payload_too_large"),
     "body over the limit (chunked)": (dict(content=_chunks(400_000), headers=PNG), 413, "payload_too_large"),
     "multipart over the limit": (dict(files={"image": ("a.png", b"\0" * 300_001, "image/png")}), 413,
@@ -114,3 +122,47 @@ async def test_gate_full_answers_503_at_once(shared_app, sample_png):
     r = await shared_app.client.post("/v1/localize", content=sample_png, headers=PNG)
     assert r.status_code == 200
     assert gate.in_use == 0
+
+
+async def test_body_not_complete_in_time_answers_408(tiny_bundle, sample_png):
+    finish = anyio.Event()
+
+    async def stalled():
+        yield sample_png[:50]
+        await finish.wait()
+
+    async with running_app(make_settings(tiny_bundle, warmup_runs=0, body_timeout_s=0.5)) as app:
+        try:
+            with anyio.fail_after(30):
+                r = await app.client.post("/v1/localize", headers=PNG, content=stalled())
+        finally:
+            finish.set()
+        assert (r.status_code, r.json()["code"], r.headers["connection"]) == (408, "request_timeout", "close")
+        assert r.headers["content-type"] == "application/problem+json"
+        ok = await app.client.post("/v1/localize", params={"iterations": 0}, content=sample_png, headers=PNG)
+        assert ok.status_code == 200
+
+
+def _mutated(data: bytes, seed: int) -> bytes:
+    """`data` with 1-8 random bytes overwritten (seeded)."""
+    rng = np.random.default_rng(seed)
+    out = bytearray(data)
+    for at in rng.integers(0, len(out), size=int(rng.integers(1, 9))):
+        out[at] = int(rng.integers(0, 256))
+    return bytes(out)
+
+
+@pytest.mark.parametrize("seed", range(12))
+async def test_mutated_images_answer_200_or_a_problem(shared_app, sample_png, seed):
+    r = await shared_app.client.post("/v1/localize", params={"iterations": 0}, content=_mutated(sample_png, seed),
+                                     headers=PNG)
+    assert r.status_code == 200 or (r.status_code in (413, 422)
+                                    and r.headers["content-type"] == "application/problem+json"), r.text
+    ok = await shared_app.client.post("/v1/localize", params={"iterations": 0}, content=sample_png, headers=PNG)
+    assert ok.status_code == 200
+
+
+async def test_large_sixteen_bit_png_is_served(shared_app, sample_png):
+    r = await shared_app.client.post("/v1/localize", params={"iterations": 0}, headers=PNG,
+                                     content=_png(Image.fromarray(np.full((900, 1100), 40000, dtype=np.uint16))))
+    assert r.status_code == 200, r.text
