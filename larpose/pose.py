@@ -191,3 +191,41 @@ def split_pose(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def join_pose(t: np.ndarray, q: np.ndarray) -> np.ndarray:
     """7-vector pose (..., 7) = [t, q]."""
     return np.concatenate([np.asarray(t), np.asarray(q)], axis=-1)
+
+
+def normalize_pose(pose: np.ndarray) -> np.ndarray:
+    """The 7-vector pose (..., 7) with its quaternion normalised (unit, w >= 0).
+
+    ValueError if any value is not finite or a quaternion's norm is below 1e-6 (no rotation).
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    t, q = split_pose(pose)
+    if not np.isfinite(pose).all():
+        raise ValueError("pose values must be finite")
+    if np.any(np.linalg.norm(q, axis=-1) < 1e-6):
+        raise ValueError("the quaternion (qw, qx, qy, qz) must not be zero")
+    return join_pose(t, normalize_quat(q))
+
+
+def rotation_vector_quat(rotvec: np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4), w first, of rotation vectors (..., 3) in radians (axis * angle)."""
+    rotvec = np.asarray(rotvec)
+    _check_last("rotvec", rotvec, 3)
+    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    half = angle / 2
+    # sin(a/2)/a -> 1/2 as a -> 0
+    scale = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5)
+    return normalize_quat(np.concatenate([np.cos(half), rotvec * scale], axis=-1))
+
+
+def perturb_pose(pose: np.ndarray, distance_m: float, angle_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """Poses (N, 7) moved by exactly `distance_m` along uniformly random directions and turned by
+    exactly `angle_deg` about uniformly random axes (in the camera frame: q * q_noise)."""
+    t, q = split_pose(np.asarray(pose, dtype=np.float64))
+    n = t.shape[0]
+    direction = rng.normal(size=(n, 3))
+    direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    q_noise = rotation_vector_quat(axis * np.radians(angle_deg))
+    return join_pose(t + direction * distance_m, normalize_quat(quat_multiply(q, q_noise)))

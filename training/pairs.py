@@ -53,6 +53,7 @@ from larpose.pose import (
     quat_multiply,
     relative_pose,
     rotation_angle_deg,
+    rotation_vector_quat,
 )
 
 _POSE_COLUMNS = ("x1", "x2", "x3", "q1", "q2", "q3", "q4")
@@ -249,15 +250,6 @@ def flip_pairs(pairs: Pairs, mask: np.ndarray) -> Pairs:
         pose_b=np.where(m1, pairs.pose_a, pairs.pose_b),
         rel=np.where(m1, join_pose(t_inv, q_inv), pairs.rel),
     )
-
-
-def rotation_vector_quat(rotvec_n3: np.ndarray) -> np.ndarray:
-    """Unit quaternions (N, 4), w first, of rotation vectors (N, 3) in radians (axis * angle)."""
-    angle = np.linalg.norm(rotvec_n3, axis=-1, keepdims=True)
-    half = angle / 2
-    # sin(a/2)/a -> 1/2 as a -> 0
-    scale = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5)
-    return normalize_quat(np.concatenate([np.cos(half), rotvec_n3 * scale], axis=-1))
 
 
 def fit_perturbation(t_est: np.ndarray, q_est: np.ndarray, t_gt: np.ndarray, q_gt: np.ndarray,

@@ -113,3 +113,33 @@ def test_rejects_wrong_shapes_and_zero_quaternion():
         pose.normalize_quat(np.zeros(3))
     with pytest.raises(ValueError, match="zero quaternion"):
         pose.normalize_quat(np.zeros(4))
+
+
+def test_rotation_vector_quat_known_values_and_matches_scipy(rng):
+    q = pose.rotation_vector_quat(np.array([[0.0, 0.0, np.pi / 2], [0.0, 0.0, 0.0], [np.pi, 0.0, 0.0]]))
+    np.testing.assert_allclose(q, [[np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)], [1, 0, 0, 0], [0, 1, 0, 0]], atol=1e-12)
+    rotvec = rng.normal(size=(50, 3))
+    want = Rotation.from_rotvec(rotvec).as_quat()[:, [3, 0, 1, 2]]
+    np.testing.assert_allclose(pose.rotation_vector_quat(rotvec), pose.normalize_quat(want), atol=1e-12)
+
+
+def test_perturb_pose_moves_and_turns_by_exactly_the_amounts_in_spread_directions(rng):
+    truth = np.concatenate([rng.normal(size=(2000, 3)), random_quat(rng, 2000)], axis=1)
+    moved = pose.perturb_pose(truth, 0.3, 10.0, rng)
+    np.testing.assert_allclose(pose.position_error_m(moved[:, :3], truth[:, :3]), 0.3, rtol=1e-12)
+    np.testing.assert_allclose(pose.orientation_error_deg(moved[:, 3:], truth[:, 3:]), 10.0, atol=1e-6)
+    directions = (moved[:, :3] - truth[:, :3]) / 0.3
+    assert np.abs(directions.mean(axis=0)).max() < 0.1  # no preferred direction
+
+
+def test_normalize_pose_normalises_and_rejects_non_finite_and_zero_rotation():
+    out = pose.normalize_pose(np.array([1.0, 2, 3, -2, 0, 0, 0]))
+    np.testing.assert_allclose(out, [1, 2, 3, 1, 0, 0, 0])
+    with pytest.raises(ValueError, match="finite"):
+        pose.normalize_pose(np.array([np.nan, 0, 0, 1, 0, 0, 0]))
+    with pytest.raises(ValueError, match="finite"):
+        pose.normalize_pose(np.array([0, 0, 0, np.inf, 0, 0, 0]))
+    with pytest.raises(ValueError, match="zero"):
+        pose.normalize_pose(np.zeros(7))
+    with pytest.raises(ValueError, match=r"\(\.\.\., 7\)"):
+        pose.normalize_pose(np.zeros(6))

@@ -9,7 +9,7 @@ from larpose.data.intrinsics import Intrinsics
 from larpose.data.scene_list import SceneList
 from larpose.data.sevenscenes import write_split_file
 from larpose.errors import DatasetFormatError
-from larpose.pose import normalize_quat, orientation_error_deg, quat_multiply, relative_pose
+from larpose.pose import normalize_quat, orientation_error_deg, quat_multiply, relative_pose, rotation_vector_quat
 from tests.training.conftest import TINY, WALL_Z, small_rotation, write_frame
 from training.pairs import (
     PAIRS_HEADER,
@@ -25,7 +25,6 @@ from training.pairs import (
     pairs_from_indices,
     perturbed_pairs,
     read_pairs_csv,
-    rotation_vector_quat,
     write_pairs_csv,
 )
 
@@ -147,11 +146,6 @@ def test_rejects_flip_of_a_pair_without_reference_image(rng):
     perturbed = perturbed_pairs(labels, scene_ids, np.arange(3), Perturbation(), rng)
     with pytest.raises(ValueError, match="reference image"):
         flip_pairs(perturbed, np.array([False, True, False]))
-
-
-def test_rotation_vector_quat_known_values():
-    q = rotation_vector_quat(np.array([[0.0, 0.0, np.pi / 2], [0.0, 0.0, 0.0], [np.pi, 0.0, 0.0]]))
-    np.testing.assert_allclose(q, [[np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)], [1, 0, 0, 0], [0, 1, 0, 0]], atol=1e-12)
 
 
 def test_perturbed_pairs_follow_the_noise_model(rng):
