@@ -35,7 +35,9 @@ def _lifespan(settings: Settings):
         threads = settings.intra_op_threads()
         log.info("loading bundle %s (%d onnxruntime threads per session)", settings.bundle_dir, threads)
         try:
-            localizer = await anyio.to_thread.run_sync(Localizer.from_bundle, settings.bundle_dir, threads)
+            localizer = await anyio.to_thread.run_sync(
+                Localizer.from_bundle, settings.bundle_dir, threads, True, settings.convergence()
+            )
         except LarposeError as exc:
             log.error("refusing to start: %s", exc)
             raise

@@ -5,7 +5,10 @@ from __future__ import annotations
 import hmac
 from typing import Annotated
 
+import numpy as np
 from fastapi import Depends, Query, Request
+
+from larpose.pose import normalize_pose
 
 from service.pipeline import Localizer
 from service.problems import ProblemError
@@ -94,5 +97,31 @@ def resolve_scene(
     return scene
 
 
+def parse_prior_pose(text: str) -> np.ndarray:
+    """The 7-vector of ``x,y,z,qw,qx,qy,qz`` with its quaternion normalised; 422 invalid_prior_pose
+    when it is not 7 comma-separated finite numbers or the quaternion is zero."""
+    fields = text.split(",")
+    try:
+        if len(fields) != 7:
+            raise ValueError(f"expected 7 comma-separated numbers x,y,z,qw,qx,qy,qz, got {len(fields)}")
+        return normalize_pose(np.array([float(f) for f in fields]))
+    except ValueError as exc:
+        raise ProblemError("invalid_prior_pose", f"prior_pose {text[:200]!r}: {exc}") from None
+
+
+def resolve_prior_pose(
+    prior_pose: Annotated[
+        str | None,
+        Query(
+            description="camera-to-world pose to refine from instead of the APR estimate: x,y,z (camera centre, "
+            "world frame, metres), qw,qx,qy,qz (camera-to-world rotation, w first; normalised, must not be zero)",
+            examples=["2.19,2.22,1.63,0.4175,-0.5153,0.5549,-0.5022"],
+        ),
+    ] = None,
+) -> np.ndarray | None:
+    return None if prior_pose is None else parse_prior_pose(prior_pose)
+
+
 IterationsParam = Annotated[int, Depends(resolve_iterations)]
+PriorPoseParam = Annotated[np.ndarray | None, Depends(resolve_prior_pose)]
 SceneParam = Annotated[str | None, Depends(resolve_scene)]

@@ -1,10 +1,12 @@
 """The torch-free inference pipeline: a bundle's ONNX graphs under onnxruntime.
 
 Per request (the bundle contract): preprocess -> ``apr`` -> scene = argmax(scene_logp) or the
-requested one -> initial pose = pose_all[scene]; image latents = latent_*_all[scene] ("shared")
-or ``image_encoder`` outputs[scene] ("paper", run once per request, only when refining) ->
+requested one -> start pose = pose_all[scene], or the caller's prior pose; image latents =
+latent_*_all[scene] ("shared") or ``image_encoder`` outputs[scene] ("paper", run once per
+request, only when refining) ->
 N times ``refine_step(latents, pose, scene)`` -> final pose. The image is encoded once; each
-iteration runs only the small refine graph.
+iteration runs only the small refine graph. The size of the last step (how far it moved the
+pose) is reported with a ``converged`` flag by a ``ConvergenceRule``.
 
 Session options (one session per graph, created once, after any worker fork):
 ``intra_op_num_threads`` = the caller's count (Settings: physical cores // workers), because the
@@ -12,7 +14,8 @@ default pins one thread per physical core of the host and several workers would 
 ``inter_op_num_threads`` = 1 and ``ORT_SEQUENTIAL`` (the graphs are chains, parallel mode only
 adds threads); ``ORT_ENABLE_ALL`` graph optimisations; thread spinning off, so idle pools do not
 burn the cores other workers and requests need; ``CPUExecutionProvider`` named explicitly.
-Shapes are static (batch 1, crop_size square), so the memory arena stays flat.
+The batch dimension is dynamic (a batch of B images runs each graph once with B rows); the
+image size is static (crop_size square).
 
 ``InferenceSession.run`` is thread-safe and releases the GIL; a Localizer keeps no per-request
 state, so one instance serves concurrent threads.
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,6 +35,7 @@ from PIL import Image
 
 from larpose.bundle import GRAPH_IO, BundleManifest, GraphSpec, load_manifest
 from larpose.errors import BundleError
+from larpose.pose import normalize_pose, orientation_error_deg, position_error_m
 from larpose.preprocess import preprocess_image
 
 _ORT_DTYPES = {"float32": "tensor(float)", "int64": "tensor(int64)"}
@@ -72,11 +77,24 @@ class StageTimings:
     """From the start of preprocessing to the end of the last iteration."""
 
 
+@dataclass(frozen=True)
+class ConvergenceRule:
+    """A refinement counts as converged when its last step moved the pose by at most both limits."""
+
+    max_step_m: float = 0.02
+    max_step_deg: float = 1.0
+
+    def converged(self, last_step_m: float, last_step_deg: float) -> bool:
+        return last_step_m <= self.max_step_m and last_step_deg <= self.max_step_deg
+
+
 @dataclass
 class LocalizationResult:
     pose: Pose
-    """Final pose: after `iterations` refinement steps (the APR pose when iterations == 0)."""
+    """Final pose: after `iterations` refinement steps from the start pose (the start itself when 0)."""
     apr_pose: Pose
+    start: str
+    """'apr' (refinement started from the APR pose) or 'prior' (from the caller's prior pose)."""
     scene_id: int
     scene_name: str
     scene_confidence: float
@@ -84,8 +102,15 @@ class LocalizationResult:
     scene_source: str
     """'classified' (argmax of the APR) or 'requested' (given by the caller)."""
     iterations: int
+    last_step_m: float | None
+    """How far the last iteration moved the camera centre, metres; None when iterations == 0."""
+    last_step_deg: float | None
+    """How far the last iteration turned the camera, degrees; None when iterations == 0."""
+    converged: bool | None
+    """`ConvergenceRule` of the Localizer applied to the last step; None when iterations == 0."""
     trace: list[RefineStep] | None
     timings: StageTimings
+    """Of the whole pass; a batch's results share it."""
 
 
 def session_options(threads: int) -> ort.SessionOptions:
@@ -120,13 +145,23 @@ def _check_signature(path: Path, name: str, spec: GraphSpec, session: ort.Infere
                                     f"{tensor.dtype} {tensor.shape} in the manifest")
 
 
-class Localizer:
-    """A bundle's graphs loaded into onnxruntime sessions; `localize` runs one image."""
+def _as_pil(image: Image.Image | np.ndarray) -> Image.Image:
+    if isinstance(image, np.ndarray):
+        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+            raise ValueError(f"an image array must be uint8 (H, W, 3), got {image.dtype} {image.shape}")
+        return Image.fromarray(image)
+    return image
 
-    def __init__(self, bundle_dir: str | Path, manifest: BundleManifest, threads: int):
+
+class Localizer:
+    """A bundle's graphs loaded into onnxruntime sessions; `localize_batch` runs B images at once."""
+
+    def __init__(self, bundle_dir: str | Path, manifest: BundleManifest, threads: int,
+                 convergence: ConvergenceRule = ConvergenceRule()):
         self.bundle_dir = Path(bundle_dir)
         self.manifest = manifest
         self.threads = threads
+        self.convergence = convergence
         self.bundle_bytes = sum((self.bundle_dir / f).stat().st_size for f in manifest.files())
         options = session_options(threads)
         self._sessions: dict[str, ort.InferenceSession] = {}
@@ -146,9 +181,10 @@ class Localizer:
                               f"image input {image_shape} does not match crop_size {crop}")
 
     @classmethod
-    def from_bundle(cls, bundle_dir: str | Path, threads: int, verify: bool = True) -> Localizer:
+    def from_bundle(cls, bundle_dir: str | Path, threads: int, verify: bool = True,
+                    convergence: ConvergenceRule = ConvergenceRule()) -> Localizer:
         """Validate the bundle (checksums too, with `verify`) and create its sessions."""
-        return cls(bundle_dir, load_manifest(bundle_dir, verify=verify), threads)
+        return cls(bundle_dir, load_manifest(bundle_dir, verify=verify), threads, convergence)
 
     @property
     def scenes(self) -> list[str]:
@@ -159,25 +195,45 @@ class Localizer:
         image: Image.Image | np.ndarray,
         iterations: int,
         scene: str | None = None,
+        prior_pose: np.ndarray | None = None,
         trace: bool = False,
     ) -> LocalizationResult:
-        """Pose of the camera that took `image` (8-bit RGB, PIL or uint8 (H, W, 3) array).
+        """Pose of the camera that took `image`: ``localize_batch`` of one image."""
+        priors = None if prior_pose is None else np.asarray(prior_pose)[None]
+        return self.localize_batch([image], iterations, scene=scene, prior_poses=priors, trace=trace)[0]
+
+    def localize_batch(
+        self,
+        images: Sequence[Image.Image | np.ndarray],
+        iterations: int,
+        scene: str | None = None,
+        prior_poses: np.ndarray | None = None,
+        trace: bool = False,
+    ) -> list[LocalizationResult]:
+        """Poses of the cameras that took `images` (8-bit RGB, PIL or uint8 (H, W, 3) arrays), in one
+        batched pass through each graph.
 
         `iterations`: refinement steps, 0 <= iterations <= manifest.max_iterations.
-        `scene`: a scene name to use instead of the APR's classification (ValueError if unknown).
+        `scene`: a scene name for every image instead of the APR's classification (ValueError if unknown).
+        `prior_poses`: (B, 7) camera-to-world poses [t (m, world frame), q (w first)] to refine from
+        instead of the APR's estimates; quaternions are normalised (ValueError if non-finite or zero).
         `trace`: keep every iteration's pose and relative pose.
         """
         if not 0 <= iterations <= self.manifest.max_iterations:
             raise ValueError(f"iterations must be in [0, {self.manifest.max_iterations}], got {iterations}")
+        if not images:
+            raise ValueError("no images to localize")
+        batch = len(images)
+        if prior_poses is not None:
+            if np.shape(prior_poses) != (batch, 7):
+                raise ValueError(f"prior_poses must have shape ({batch}, 7), got {np.shape(prior_poses)}")
+            prior_poses = normalize_pose(prior_poses).astype(np.float32)
         requested_id = None if scene is None else self.manifest.scene_id(scene)
-        if isinstance(image, np.ndarray):
-            if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-                raise ValueError(f"an image array must be uint8 (H, W, 3), got {image.dtype} {image.shape}")
-            image = Image.fromarray(image)
+        pil_images = [_as_pil(image) for image in images]
         timings = StageTimings()
         start = time.perf_counter()
 
-        x_b3hw = preprocess_image(image, self.manifest.preprocess)[None]
+        x_b3hw = np.stack([preprocess_image(image, self.manifest.preprocess) for image in pil_images])
         after_pre = time.perf_counter()
         timings.preprocess_ms = (after_pre - start) * 1e3
 
@@ -187,10 +243,13 @@ class Localizer:
         after_apr = time.perf_counter()
         timings.apr_ms = (after_apr - after_pre) * 1e3
 
-        scene_id = int(np.argmax(scene_logp[0])) if requested_id is None else requested_id
-        pose_b7 = np.ascontiguousarray(pose_all[:, scene_id], dtype=np.float32)
-        apr_pose = Pose.from_vector(pose_b7[0])
-        steps: list[RefineStep] = []
+        rows = np.arange(batch)
+        scene_ids = np.argmax(scene_logp, axis=1) if requested_id is None else np.full(batch, requested_id)
+        scene_ids = scene_ids.astype(np.int64)
+        apr_b7 = np.ascontiguousarray(pose_all[rows, scene_ids], dtype=np.float32)
+        pose_b7 = apr_b7 if prior_poses is None else prior_poses
+        steps: list[list[RefineStep]] = [[] for _ in rows]
+        last_step_m = last_step_deg = None
         if iterations > 0:
             if self.manifest.visual_encoder == "paper":
                 latent_x_all, latent_q_all = self._sessions["image_encoder"].run(
@@ -198,29 +257,43 @@ class Localizer:
                 )
                 timings.image_encode_ms = (time.perf_counter() - after_apr) * 1e3
             feeds = {
-                "latent_x": np.ascontiguousarray(latent_x_all[:, scene_id]),
-                "latent_q": np.ascontiguousarray(latent_q_all[:, scene_id]),
-                "scene": np.array([scene_id], dtype=np.int64),
+                "latent_x": np.ascontiguousarray(latent_x_all[rows, scene_ids]),
+                "latent_q": np.ascontiguousarray(latent_q_all[rows, scene_ids]),
+                "scene": scene_ids,
             }
             refine = self._sessions["refine_step"]
             for _ in range(iterations):
                 step_start = time.perf_counter()
-                pose_b7, rel_pose_b7 = refine.run(list(GRAPH_IO["refine_step"][1]), {**feeds, "pose": pose_b7})
+                input_b7 = pose_b7
+                pose_b7, rel_pose_b7 = refine.run(list(GRAPH_IO["refine_step"][1]), {**feeds, "pose": input_b7})
                 timings.refine_ms.append((time.perf_counter() - step_start) * 1e3)
                 if trace:
-                    steps.append(RefineStep(Pose.from_vector(pose_b7[0]), Pose.from_vector(rel_pose_b7[0])))
+                    for i in rows:
+                        steps[i].append(RefineStep(Pose.from_vector(pose_b7[i]), Pose.from_vector(rel_pose_b7[i])))
+            last_step_m = position_error_m(pose_b7[:, :3], input_b7[:, :3])
+            last_step_deg = orientation_error_deg(pose_b7[:, 3:], input_b7[:, 3:])
         timings.total_ms = (time.perf_counter() - start) * 1e3
-        return LocalizationResult(
-            pose=Pose.from_vector(pose_b7[0]),
-            apr_pose=apr_pose,
-            scene_id=scene_id,
-            scene_name=self.manifest.scenes[scene_id],
-            scene_confidence=math.exp(float(scene_logp[0, scene_id])),
-            scene_source="classified" if requested_id is None else "requested",
-            iterations=iterations,
-            trace=steps if trace else None,
-            timings=timings,
-        )
+        results = []
+        for i in rows:
+            sid = int(scene_ids[i])
+            step_m = None if last_step_m is None else float(last_step_m[i])
+            step_deg = None if last_step_deg is None else float(last_step_deg[i])
+            results.append(LocalizationResult(
+                pose=Pose.from_vector(pose_b7[i]),
+                apr_pose=Pose.from_vector(apr_b7[i]),
+                start="apr" if prior_poses is None else "prior",
+                scene_id=sid,
+                scene_name=self.manifest.scenes[sid],
+                scene_confidence=math.exp(float(scene_logp[i, sid])),
+                scene_source="classified" if requested_id is None else "requested",
+                iterations=iterations,
+                last_step_m=step_m,
+                last_step_deg=step_deg,
+                converged=None if step_m is None else self.convergence.converged(step_m, step_deg),
+                trace=steps[i] if trace else None,
+                timings=timings,
+            ))
+        return results
 
     def warm_up(self, runs: int, iterations: int) -> None:
         """Run the whole pipeline `runs` times on a mid-grey image (first-run allocations, caches)."""

@@ -43,6 +43,7 @@ CODES: dict[str, tuple[int, str]] = {
     "truncated_image": (422, "Truncated image"),
     "iterations_out_of_range": (422, "Iterations out of range"),
     "unknown_scene": (422, "Unknown scene"),
+    "invalid_prior_pose": (422, "Invalid prior pose"),
     "overloaded": (503, "Server busy"),
     "benchmark_busy": (503, "A benchmark is already running"),
     "not_ready": (503, "Not ready"),

@@ -11,7 +11,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.pipeline import LocalizationResult, Pose, RefineStep
+from service.pipeline import ConvergenceRule, LocalizationResult, Pose, RefineStep
 from service.telemetry import MemoryUsage
 
 
@@ -55,6 +55,27 @@ class SceneOut(_Out):
     )
 
 
+class ConvergenceOut(_Out):
+    """How much the last refinement iteration still moved the pose: small steps mean the refiner settled."""
+
+    last_step_m: float | None = Field(
+        description="distance the last iteration moved the camera centre, metres; null when iterations = 0"
+    )
+    last_step_deg: float | None = Field(
+        description="angle the last iteration turned the camera, degrees; null when iterations = 0"
+    )
+    converged: bool | None = Field(
+        description="last_step_m <= max_step_m and last_step_deg <= max_step_deg; null when iterations = 0"
+    )
+    max_step_m: float = Field(description="the server's threshold for converged, metres")
+    max_step_deg: float = Field(description="the server's threshold for converged, degrees")
+
+    @classmethod
+    def of(cls, result: LocalizationResult, rule: ConvergenceRule) -> ConvergenceOut:
+        return cls(last_step_m=result.last_step_m, last_step_deg=result.last_step_deg, converged=result.converged,
+                   max_step_m=rule.max_step_m, max_step_deg=rule.max_step_deg)
+
+
 class TraceStepOut(_Out):
     iteration: int = Field(ge=1, description="refinement iteration, from 1")
     pose: PoseOut = Field(description="pose after this iteration")
@@ -95,9 +116,13 @@ class LocalizeResponse(_Out):
     request_id: str = Field(description="the X-Request-ID sent, or a generated one")
     bundle_id: str = Field(description="id of the model bundle that answered")
     iterations: int = Field(ge=0, description="refinement iterations run")
-    pose: PoseOut = Field(description="final pose: the APR pose refined `iterations` times")
-    apr_pose: PoseOut = Field(description="the APR's initial pose for the scene used")
+    pose: PoseOut = Field(description="final pose: the start pose (see `start`) refined `iterations` times")
+    apr_pose: PoseOut = Field(description="the APR's estimate for the scene used (whatever the start)")
+    start: Literal["apr", "prior"] = Field(
+        description="where the refinement started: 'apr' (the APR's estimate) or 'prior' (the `prior_pose` sent)"
+    )
     scene: SceneOut
+    convergence: ConvergenceOut
     trace: list[TraceStepOut] | None = Field(description="every iteration, when `trace=true`; else null")
     timing_ms: TimingOut
     memory: MemoryOut
@@ -105,7 +130,7 @@ class LocalizeResponse(_Out):
     @classmethod
     def of(
         cls, result: LocalizationResult, request_id: str, bundle_id: str, decode_ms: float, memory: MemoryUsage,
-        trace: bool,
+        trace: bool, rule: ConvergenceRule,
     ) -> LocalizeResponse:
         t = result.timings
         return cls(
@@ -114,8 +139,10 @@ class LocalizeResponse(_Out):
             iterations=result.iterations,
             pose=PoseOut.of(result.pose),
             apr_pose=PoseOut.of(result.apr_pose),
+            start=result.start,
             scene=SceneOut(name=result.scene_name, id=result.scene_id, confidence=min(1.0, result.scene_confidence),
                            source=result.scene_source),
+            convergence=ConvergenceOut.of(result, rule),
             trace=[TraceStepOut.of(i + 1, s) for i, s in enumerate(result.trace or [])] if trace else None,
             timing_ms=TimingOut(decode_ms=decode_ms, preprocess_ms=t.preprocess_ms, apr_ms=t.apr_ms,
                                 image_encode_ms=t.image_encode_ms, refine_ms=list(t.refine_ms),

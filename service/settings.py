@@ -11,6 +11,8 @@ from PIL import Image
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.pipeline import ConvergenceRule
+
 DEFAULT_BUNDLE_DIR = Path(__file__).resolve().parent / "default_bundle"
 """The bundle committed with the code; ``larpose serve`` uses it unless told otherwise."""
 
@@ -47,6 +49,18 @@ class Settings(BaseSettings):
         description="bearer token for POST /v1/benchmark; required when listening beyond loopback",
     )
     benchmark_max_repeats: int = Field(default=200, ge=1, description="largest repeats per benchmark call")
+    max_batch: int = Field(default=8, ge=1, description="most images in one Open Inference Protocol request")
+    converged_max_step_m: float = Field(
+        default=ConvergenceRule.max_step_m, ge=0,
+        description="converged when the last refinement step moved the camera centre by at most this, metres",
+    )
+    converged_max_step_deg: float = Field(
+        default=ConvergenceRule.max_step_deg, ge=0,
+        description="... and turned the camera by at most this, degrees",
+    )
+
+    def convergence(self) -> ConvergenceRule:
+        return ConvergenceRule(max_step_m=self.converged_max_step_m, max_step_deg=self.converged_max_step_deg)
 
     def intra_op_threads(self) -> int:
         """`threads`, or max(1, physical cores // workers) (onnxruntime ignores OMP_NUM_THREADS)."""

@@ -7,7 +7,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, Request
 
-from service.deps import IterationsParam, RequestIdDep, SceneParam, ServiceDep
+from service.deps import IterationsParam, PriorPoseParam, RequestIdDep, SceneParam, ServiceDep
 from service.imaging import decode_image
 from service.pipeline import LocalizationResult
 from service.problems import problem_responses
@@ -25,7 +25,7 @@ router = APIRouter(prefix="/v1", tags=["localize"])
     responses=problem_responses(
         "bad_request", "payload_too_large", "image_too_large", "unsupported_media_type", "validation_error",
         "missing_image", "empty_image", "invalid_image", "truncated_image", "iterations_out_of_range",
-        "unknown_scene", "overloaded",
+        "unknown_scene", "invalid_prior_pose", "overloaded",
     ),
 )
 async def localize(
@@ -34,12 +34,15 @@ async def localize(
     request_id: RequestIdDep,
     iterations: IterationsParam,
     scene: SceneParam,
+    prior_pose: PriorPoseParam,
     trace: Annotated[bool, Query(description="include every refinement iteration in the answer")] = False,
 ) -> LocalizeResponse:
-    """Camera pose of one image: APR estimate, then `iterations` PAE-RPR refinement steps.
+    """Camera pose of one image: APR estimate, then `iterations` PAE-RPR refinement steps, started
+    from the APR estimate or, with `prior_pose`, from the caller's pose (a tracked pose to correct).
 
-    The pose is camera-to-world: position_m is the camera centre in the scene's world frame
-    (metres), quaternion_wxyz the camera-to-world rotation, w first.
+    Poses are camera-to-world: position_m is the camera centre in the scene's world frame
+    (metres), quaternion_wxyz the camera-to-world rotation, w first. `convergence` reports how far
+    the last iteration still moved the pose.
     """
     data = await read_image_upload(request)
     settings, localizer = service.settings, service.localizer
@@ -48,7 +51,7 @@ async def localize(
         start = time.perf_counter()
         image = decode_image(data, settings.max_image_pixels)
         decode_ms = (time.perf_counter() - start) * 1e3
-        return localizer.localize(image, iterations, scene=scene, trace=trace), decode_ms
+        return localizer.localize(image, iterations, scene=scene, prior_pose=prior_pose, trace=trace), decode_ms
 
     result, decode_ms = await service.run_inference(work)
     stage = service.metrics.stage_seconds
@@ -62,5 +65,6 @@ async def localize(
         stage.labels("refine").observe(step_ms / 1e3)
     stage.labels("total").observe((decode_ms + t.total_ms) / 1e3)
     return LocalizeResponse.of(
-        result, request_id, localizer.manifest.bundle_id, decode_ms, memory_usage(localizer.bundle_bytes), trace
+        result, request_id, localizer.manifest.bundle_id, decode_ms, memory_usage(localizer.bundle_bytes), trace,
+        localizer.convergence,
     )

@@ -54,6 +54,10 @@ CASES = {
                                      "iterations_out_of_range"),
     "unknown scene": (dict(params={"scene": "garden"}, content=b"x", headers=PNG), 422, "unknown_scene"),
     "empty scene": (dict(params={"scene": ""}, content=b"x", headers=PNG), 422, "validation_error"),
+    **{f"prior pose {name}": (dict(params={"prior_pose": value}, content=b"x", headers=PNG), 422, "invalid_prior_pose")
+       for name, value in (("with 6 numbers", "1,2,3,1,0,0"), ("with 8 numbers", "1,2,3,1,0,0,0,0"),
+                           ("not numbers", "a,b,c,1,0,0,0"), ("empty", ""), ("NaN", "nan,0,0,1,0,0,0"),
+                           ("infinite", "0,0,0,inf,0,0,0"), ("zero quaternion", "1,2,3,0,0,0,0"))},
 }
 
 

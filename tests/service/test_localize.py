@@ -25,8 +25,9 @@ async def test_response_schema_and_values(shared_app, localizer, sample_png):
     r = await _post(shared_app, sample_png, iterations=3)
     assert r.status_code == 200, r.text
     body = r.json()
-    assert set(body) == {"request_id", "bundle_id", "iterations", "pose", "apr_pose", "scene", "trace",
-                         "timing_ms", "memory"}
+    assert set(body) == {"request_id", "bundle_id", "iterations", "pose", "apr_pose", "start", "scene",
+                         "convergence", "trace", "timing_ms", "memory"}
+    assert body["start"] == "apr"
     assert body["bundle_id"] == localizer.manifest.bundle_id
     assert body["iterations"] == 3 and body["trace"] is None
     assert body["request_id"] == r.headers["x-request-id"]
@@ -47,6 +48,27 @@ async def test_response_schema_and_values(shared_app, localizer, sample_png):
     memory = body["memory"]
     assert memory["bundle_bytes"] == sum((localizer.bundle_dir / f).stat().st_size for f in localizer.manifest.files())
     assert 0 < memory["rss_bytes"] <= memory["peak_rss_bytes"]
+
+
+async def test_prior_pose_is_the_start_and_the_apr_pose_stays(shared_app, localizer, sample_png):
+    prior = [0.5, -1.0, 2.0, 2.0, 0.0, 0.0, 2.0]  # quaternion of norm 2.83: normalised
+    text = ",".join(map(str, prior))
+    at_prior = (await _post(shared_app, sample_png, iterations=0, prior_pose=text)).json()
+    from_apr = (await _post(shared_app, sample_png, iterations=2)).json()
+    assert at_prior["start"] == "prior" and from_apr["start"] == "apr"
+    np.testing.assert_allclose(at_prior["pose"]["position_m"], prior[:3])
+    np.testing.assert_allclose(at_prior["pose"]["quaternion_wxyz"], [0.5**0.5, 0, 0, 0.5**0.5], rtol=1e-6)
+    assert at_prior["apr_pose"] == from_apr["apr_pose"]
+    assert at_prior["convergence"]["last_step_m"] is None and at_prior["convergence"]["converged"] is None
+    refined = (await _post(shared_app, sample_png, iterations=2, prior_pose=text, scene="checkout")).json()
+    expected = localizer.localize(decode_image(sample_png, 10**6), 2, scene="checkout", prior_pose=np.array(prior))
+    np.testing.assert_allclose(refined["pose"]["position_m"], expected.pose.position_m, rtol=1e-6, atol=1e-7)
+    assert refined["scene"]["source"] == "requested" and refined["start"] == "prior"
+    convergence = refined["convergence"]
+    assert convergence["last_step_m"] == pytest.approx(expected.last_step_m)
+    assert convergence["last_step_deg"] == pytest.approx(expected.last_step_deg)
+    assert convergence["converged"] == expected.converged
+    assert (convergence["max_step_m"], convergence["max_step_deg"]) == (0.02, 1.0)
 
 
 async def test_iterations_zero_is_the_apr_pose(shared_app, sample_png):

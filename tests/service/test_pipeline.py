@@ -10,7 +10,8 @@ from PIL import Image
 
 from larpose.bundle import sha256_file
 from larpose.errors import BundleError
-from service.pipeline import Localizer, session_options
+from larpose.pose import orientation_error_deg, position_error_m
+from service.pipeline import ConvergenceRule, Localizer, session_options
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +44,52 @@ def test_rejects_bad_arguments(localizer, rng):
         localizer.localize(rgb, iterations=0, scene="garden")
     with pytest.raises(ValueError, match="uint8"):
         localizer.localize(rgb.astype(np.float32), iterations=0)
+
+
+def _vector(pose) -> np.ndarray:
+    return np.array([*pose.position_m, *pose.quaternion_wxyz])
+
+
+def test_a_batch_gives_each_image_its_single_answer(localizer, rng):
+    images = [rng.integers(0, 256, size=(70 + 5 * i, 90, 3), dtype=np.uint8) for i in range(3)]
+    priors = np.array([[0.1, 0.2, 0.3, 1, 0, 0, 0], [1, 1, 1, 0.5, 0.5, 0.5, 0.5], [-1, 0, 2, 0, 1, 0, 0]])
+    for prior_poses in (None, priors):
+        batch = localizer.localize_batch(images, iterations=2, prior_poses=prior_poses, trace=True)
+        assert len(batch) == 3 and len(batch[0].timings.refine_ms) == 2  # one refine pass per iteration
+        for i, image in enumerate(images):
+            single = localizer.localize(image, iterations=2, prior_pose=None if prior_poses is None else priors[i])
+            np.testing.assert_allclose(_vector(batch[i].pose), _vector(single.pose), atol=1e-5)
+            np.testing.assert_allclose(_vector(batch[i].apr_pose), _vector(single.apr_pose), atol=1e-5)
+            assert batch[i].scene_id == single.scene_id and batch[i].start == single.start
+
+
+def test_refinement_starts_from_a_normalised_prior_and_keeps_the_apr_pose(localizer, rng):
+    rgb = rng.integers(0, 256, size=(64, 80, 3), dtype=np.uint8)
+    from_apr = localizer.localize(rgb, iterations=1)
+    prior = np.array([0.5, -1.0, 2.0, 2.0, 0.0, 0.0, 2.0])  # norm 2*sqrt(2): normalised to (0.707, 0, 0, 0.707)
+    at_prior = localizer.localize(rgb, iterations=0, prior_pose=prior)
+    assert at_prior.start == "prior" and from_apr.start == "apr"
+    np.testing.assert_allclose(_vector(at_prior.pose), [0.5, -1, 2, 0.5**0.5, 0, 0, 0.5**0.5], atol=1e-6)
+    assert at_prior.apr_pose == from_apr.apr_pose and at_prior.last_step_m is None and at_prior.converged is None
+    refined = localizer.localize(rgb, iterations=1, prior_pose=prior)
+    unit = localizer.localize(rgb, iterations=1, prior_pose=np.array([0.5, -1.0, 2.0, 1, 0, 0, 1]) / [1, 1, 1, 2**0.5, 1, 1, 2**0.5])
+    np.testing.assert_allclose(_vector(refined.pose), _vector(unit.pose), atol=1e-6)
+    assert position_error_m(_vector(refined.pose)[:3], _vector(from_apr.pose)[:3]) > 0.1
+    for bad in ([np.nan, 0, 0, 1, 0, 0, 0], [0, 0, 0, 0, 0, 0, 0], [0, 0, 0, 1, 0, 0]):
+        with pytest.raises(ValueError, match="finite|zero|shape"):
+            localizer.localize(rgb, iterations=1, prior_pose=np.array(bad, dtype=np.float64))
+
+
+def test_last_step_is_the_last_iterations_move_and_sets_converged(tiny_bundle, rng):
+    rgb = rng.integers(0, 256, size=(64, 64, 3), dtype=np.uint8)
+    result = Localizer.from_bundle(tiny_bundle, threads=1).localize(rgb, iterations=3, trace=True)
+    before, after = _vector(result.trace[-2].pose), _vector(result.trace[-1].pose)
+    assert result.last_step_m == pytest.approx(float(position_error_m(after[:3], before[:3])), abs=1e-6)
+    assert result.last_step_deg == pytest.approx(float(orientation_error_deg(after[3:], before[3:])), abs=1e-3)
+    loose = ConvergenceRule(max_step_m=result.last_step_m + 1e-3, max_step_deg=result.last_step_deg + 1e-3)
+    strict = ConvergenceRule(max_step_m=result.last_step_m / 2, max_step_deg=result.last_step_deg + 1)
+    assert Localizer.from_bundle(tiny_bundle, threads=1, convergence=loose).localize(rgb, iterations=3).converged
+    assert not Localizer.from_bundle(tiny_bundle, threads=1, convergence=strict).localize(rgb, iterations=3).converged
 
 
 def test_rejects_manifest_that_disagrees_with_the_graph(tiny_bundle, tmp_path):

@@ -65,6 +65,12 @@ async def test_openapi_documents_units(shared_app):
     assert "camera-to-world" in pose["quaternion_wxyz"]["description"]
     body = schema["paths"]["/v1/localize"]["post"]["requestBody"]["content"]
     assert set(body) == {"multipart/form-data", "image/jpeg", "image/png", "image/webp"}
+    params = {p["name"]: p for p in schema["paths"]["/v1/localize"]["post"]["parameters"]}
+    prior = params["prior_pose"]["description"]
+    assert "camera-to-world" in prior and "world frame, metres" in prior and "w first" in prior
+    convergence = schema["components"]["schemas"]["ConvergenceOut"]["properties"]
+    assert "metres" in convergence["last_step_m"]["description"]
+    assert "degrees" in convergence["last_step_deg"]["description"]
 
 
 async def test_metrics_count_requests_and_stages(shared_app, sample_png):
