@@ -21,7 +21,7 @@ from larpose.errors import LarposeError
 from service.middleware import BodySizeLimitMiddleware, MetricsMiddleware, RequestIdMiddleware
 from service.pipeline import Localizer
 from service.problems import install_problem_handlers
-from service.routers import benchmark, health, localize, metrics, model
+from service.routers import benchmark, health, infer, localize, metrics, model
 from service.settings import Settings
 from service.state import InferenceGate, ServiceState
 from service.telemetry import ServiceMetrics
@@ -82,7 +82,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(MetricsMiddleware)
     app.add_middleware(RequestIdMiddleware)
-    for router in (localize.router, benchmark.router, health.router, model.router, metrics.router):
+    for router in (localize.router, infer.router, benchmark.router, health.router, model.router, metrics.router):
         app.include_router(router)
     return app
 

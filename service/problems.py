@@ -29,6 +29,8 @@ log = logging.getLogger(__name__)
 
 CODES: dict[str, tuple[int, str]] = {
     "bad_request": (400, "Malformed request"),
+    "invalid_inference_request": (400, "Malformed inference request"),
+    "batch_too_large": (400, "Too many images in one request"),
     "unauthorized": (401, "Missing or wrong bearer token"),
     "benchmark_disabled": (403, "Benchmark disabled"),
     "not_found": (404, "Not found"),

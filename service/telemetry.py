@@ -14,6 +14,8 @@ import psutil
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
 from prometheus_client.process_collector import ProcessCollector
 
+from service.pipeline import StageTimings
+
 STAGES = ("decode", "preprocess", "apr", "image_encode", "refine", "total")
 _LATENCY_BUCKETS_S = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 
@@ -45,6 +47,18 @@ class ServiceMetrics:
             ("reason",), registry=self.registry,
         )
         self.bundle = Info("larpose_bundle", "the model bundle being served", registry=self.registry)
+
+    def observe_stages(self, timings: StageTimings, decode_ms: float) -> None:
+        """One request's stage latencies (decode measured by the route, the rest by the Localizer)."""
+        stage = self.stage_seconds
+        stage.labels("decode").observe(decode_ms / 1e3)
+        stage.labels("preprocess").observe(timings.preprocess_ms / 1e3)
+        stage.labels("apr").observe(timings.apr_ms / 1e3)
+        if timings.image_encode_ms is not None:
+            stage.labels("image_encode").observe(timings.image_encode_ms / 1e3)
+        for step_ms in timings.refine_ms:
+            stage.labels("refine").observe(step_ms / 1e3)
+        stage.labels("total").observe((decode_ms + timings.total_ms) / 1e3)
 
 
 @dataclass(frozen=True)

@@ -54,16 +54,7 @@ async def localize(
         return localizer.localize(image, iterations, scene=scene, prior_pose=prior_pose, trace=trace), decode_ms
 
     result, decode_ms = await service.run_inference(work)
-    stage = service.metrics.stage_seconds
-    t = result.timings
-    stage.labels("decode").observe(decode_ms / 1e3)
-    stage.labels("preprocess").observe(t.preprocess_ms / 1e3)
-    stage.labels("apr").observe(t.apr_ms / 1e3)
-    if t.image_encode_ms is not None:
-        stage.labels("image_encode").observe(t.image_encode_ms / 1e3)
-    for step_ms in t.refine_ms:
-        stage.labels("refine").observe(step_ms / 1e3)
-    stage.labels("total").observe((decode_ms + t.total_ms) / 1e3)
+    service.metrics.observe_stages(result.timings, decode_ms)
     return LocalizeResponse.of(
         result, request_id, localizer.manifest.bundle_id, decode_ms, memory_usage(localizer.bundle_bytes), trace,
         localizer.convergence,

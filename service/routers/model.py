@@ -9,11 +9,14 @@ from fastapi import APIRouter, Response
 import larpose
 from larpose.bundle import BundleManifest
 from service.deps import ServiceDep
+from service.oip import OUTPUTS
 from service.problems import ProblemError, problem_responses
 
 router = APIRouter(tags=["model"])
 MODEL_NAME = "larpose"
 """The model's name on the OIP v2 routes (/v2/models/larpose)."""
+MODEL_VERSION = "1"
+"""The one version advertised (/v2/models/larpose/versions/1/...)."""
 
 
 @router.get("/v1/model", response_model=BundleManifest)
@@ -25,35 +28,43 @@ async def model_manifest(service: ServiceDep) -> BundleManifest:
 
 @router.get("/v2")
 async def server_metadata() -> dict[str, Any]:
-    """OIP v2 server metadata."""
-    return {"name": "larpose", "version": larpose.__version__, "extensions": []}
+    """OIP v2 server metadata; inference accepts and returns binary tensor data."""
+    return {"name": "larpose", "version": larpose.__version__, "extensions": ["binary_tensor_data"]}
 
 
-def _check_name(name: str) -> None:
+def check_model(name: str, version: str | None = None) -> None:
+    """404 not_found unless `name` is the served model and `version` (when given) its version."""
     if name != MODEL_NAME:
         raise ProblemError("not_found", f"no model named {name!r}; this server serves {MODEL_NAME!r}")
+    if version is not None and version != MODEL_VERSION:
+        raise ProblemError("not_found", f"model {MODEL_NAME!r} has no version {version!r}; it has {MODEL_VERSION!r}")
 
 
 @router.get("/v2/models/{name}", responses=problem_responses("not_found"))
-async def model_metadata(name: str, service: ServiceDep) -> dict[str, Any]:
-    """OIP v2 model metadata: one encoded image in; position (m, world frame) and camera-to-world
-    quaternion (w first) out. ``bundle_id`` identifies the graphs."""
-    _check_name(name)
+@router.get("/v2/models/{name}/versions/{version}", responses=problem_responses("not_found"))
+async def model_metadata(name: str, service: ServiceDep, version: str | None = None) -> dict[str, Any]:
+    """OIP v2 model metadata: the inference inputs and outputs, -1 = the batch dimension B (at most
+    ``max_batch``). Inputs: `image` BYTES [B] (encoded JPEG/PNG/WEBP), optional `prior_pose` FP32 [B, 7].
+    Outputs: `pose`, `apr_pose` FP32 [B, 7] (x, y, z metres in the world frame; qw, qx, qy, qz
+    camera-to-world), `scene_id` INT64 [B], `scene_confidence` FP32 [B]. ``bundle_id`` identifies the graphs."""
+    check_model(name, version)
     return {
         "name": MODEL_NAME,
+        "versions": [MODEL_VERSION],
         "platform": "onnxruntime_onnx",
-        "inputs": [{"name": "image", "datatype": "BYTES", "shape": [1]}],
-        "outputs": [
-            {"name": "position_m", "datatype": "FP32", "shape": [3]},
-            {"name": "quaternion_wxyz", "datatype": "FP32", "shape": [4]},
-            {"name": "scene", "datatype": "BYTES", "shape": [1]},
-        ],
+        "inputs": [{"name": "image", "datatype": "BYTES", "shape": [-1]},
+                   {"name": "prior_pose", "datatype": "FP32", "shape": [-1, 7]}],
+        "outputs": [{"name": name, "datatype": datatype, "shape": [-1, *shape]}
+                    for name, (datatype, shape) in OUTPUTS.items()],
         "bundle_id": service.localizer.manifest.bundle_id,
+        "max_batch": service.settings.max_batch,
     }
 
 
 @router.get("/v2/models/{name}/ready", response_class=Response, responses=problem_responses("not_found"))
-async def model_ready(name: str, service: ServiceDep) -> Response:
-    """200 (empty body) when the model is ready, 503 otherwise; 404 for another name (OIP v2)."""
-    _check_name(name)
+@router.get("/v2/models/{name}/versions/{version}/ready", response_class=Response,
+            responses=problem_responses("not_found"))
+async def model_ready(name: str, service: ServiceDep, version: str | None = None) -> Response:
+    """200 (empty body) when the model is ready, 503 otherwise; 404 for another name or version (OIP v2)."""
+    check_model(name, version)
     return Response(status_code=200 if service.ready else 503)

@@ -51,3 +51,13 @@ def test_cdf_counts_infinite_errors_in_the_denominator():
     x, y = metrics.cdf(np.array([0.05, 0.15, np.inf, np.inf]), upper=0.3, points=4)
     np.testing.assert_allclose(x, [0.0, 0.1, 0.2, 0.3])
     np.testing.assert_allclose(y, [0.0, 0.25, 0.5, 0.5])
+
+
+def test_rank_correlation_matches_scipy_with_ties(rng):
+    from scipy.stats import spearmanr
+
+    a = rng.integers(0, 10, size=200).astype(float)  # many ties
+    b = a + rng.normal(size=200) * 3
+    assert metrics.rank_correlation(a, b) == pytest.approx(spearmanr(a, b).statistic, abs=1e-12)
+    assert metrics.rank_correlation(a, -a) == pytest.approx(-1.0)
+    assert np.isnan(metrics.rank_correlation(np.ones(5), np.arange(5.0)))

@@ -12,11 +12,16 @@ seeded noise with made-up ground truth.
 from __future__ import annotations
 
 import io
+import os
 import shutil
+import signal
 import socket
+import subprocess
+import sys
+import time
 import warnings
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
+from collections.abc import AsyncIterator, Iterator
+from contextlib import asynccontextmanager, contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -278,3 +283,38 @@ async def shared_app(tiny_bundle: Path) -> AsyncIterator[RunningApp]:
     """The app over the "shared" tiny bundle, started once for the session."""
     async with running_app(make_settings(tiny_bundle)) as running:
         yield running
+
+
+@contextmanager
+def larpose_serve(bundle_dir: Path, *flags: str, ready_timeout_s: float = 90) -> Iterator[str]:
+    """A real ``larpose serve`` subprocess on a free loopback port, until ready; yields its base URL
+    and stops it with SIGTERM (its log is in the failure message when it exits early)."""
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("LARPOSE_")}
+    server = subprocess.Popen(
+        [sys.executable, "-m", "larpose.cli", "serve", "--bundle", str(bundle_dir), "--port", str(port),
+         "--warmup-runs", "1", *flags],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+    )
+    try:
+        deadline = time.monotonic() + ready_timeout_s
+        while True:
+            if server.poll() is not None:
+                pytest.fail(f"larpose serve exited with {server.returncode}:\n{server.communicate()[0]}")
+            try:
+                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > deadline:
+                pytest.fail(f"larpose serve not ready after {ready_timeout_s} s")
+            time.sleep(0.2)
+        yield base
+    finally:
+        server.send_signal(signal.SIGTERM)
+        try:
+            server.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.communicate()

@@ -49,10 +49,10 @@ async def test_model_routes(shared_app, tiny_bundle):
         (tiny_bundle / "manifest.json").read_text()
     )
     server = (await c.get("/v2")).json()
-    assert server["name"] == "larpose" and server["extensions"] == []
+    assert server["name"] == "larpose" and server["extensions"] == ["binary_tensor_data"]
     model = (await c.get("/v2/models/larpose")).json()
     assert model["bundle_id"] == manifest["bundle_id"]
-    assert [o["name"] for o in model["outputs"]] == ["position_m", "quaternion_wxyz", "scene"]
+    assert [o["name"] for o in model["outputs"]] == ["pose", "apr_pose", "scene_id", "scene_confidence"]
     r = await c.get("/v2/models/other")
     assert (r.status_code, r.json()["code"]) == (404, "not_found")
     assert r.json()["error"] == "no model named 'other'; this server serves 'larpose'"
