@@ -150,8 +150,8 @@ def confidence(localizer: Localizer, images, truth, rng) -> dict[str, Any]:
         "iterations": iterations,
         "rule": {"max_step_m": localizer.convergence.max_step_m, "max_step_deg": localizer.convergence.max_step_deg},
         "by_converged": _split_by(converged, pos, rot),
-        "median_last_step_m": float(np.median(step_m)),
-        "median_last_step_deg": float(np.median(step_deg)),
+        "last_step_quartiles_m": np.quantile(step_m, [0.25, 0.5, 0.75]).tolist(),
+        "last_step_quartiles_deg": np.quantile(step_deg, [0.25, 0.5, 0.75]).tolist(),
         "rank_correlation": {
             "last_step_m_vs_position_error": rank_correlation(step_m, pos),
             "last_step_deg_vs_orientation_error": rank_correlation(step_deg, rot),

@@ -49,17 +49,19 @@ def _lifespan(settings: Settings):
             limiter=anyio.CapacityLimiter(settings.inference_concurrency),
         )
         manifest = localizer.manifest
-        service.metrics.bundle.info({"bundle_id": manifest.bundle_id, "visual_encoder": manifest.visual_encoder,
-                                     "scenes": str(len(manifest.scenes))})
+        service.metrics.bundle.labels(manifest.bundle_id, manifest.visual_encoder, str(len(manifest.scenes))).set(1)
         await anyio.to_thread.run_sync(localizer.warm_up, settings.warmup_runs, service.default_iterations)
         if not settings.is_loopback() and settings.benchmark_token is None:
             log.warning("listening on %s without LARPOSE_BENCHMARK_TOKEN: /v1/benchmark is disabled", settings.host)
         service.ready = True
+        service.metrics.workers_ready.inc()
         log.info("ready: bundle %s, scenes %s", manifest.bundle_id, ", ".join(manifest.scenes))
         try:
             yield {"service": service}
         finally:
             service.ready = False
+            service.metrics.workers_ready.dec()
+            service.metrics.worker_exited()
 
     return lifespan
 

@@ -13,6 +13,8 @@ import argparse
 import copy
 import importlib.util
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 from larpose.errors import MissingExtraError
@@ -63,6 +65,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     from larpose.bundle import load_manifest
     from service.settings import Settings
+    from service.telemetry import MULTIPROC_ENV
 
     overrides = {field: getattr(args, field) for _, field, _, _ in _FLAGS if getattr(args, field) is not None}
     settings = Settings(**overrides)
@@ -74,14 +77,23 @@ def _serve(args: argparse.Namespace) -> int:
     # uvicorn configures logging in every worker; route the service's own loggers through it too.
     log_config = copy.deepcopy(LOGGING_CONFIG)
     log_config["loggers"]["service"] = {"handlers": ["default"], "level": args.log_level.upper(), "propagate": False}
-    uvicorn.run(
-        "service.app:create_app_from_env",
-        factory=True,
-        host=settings.host,
-        port=settings.port,
-        workers=settings.workers,
-        log_level=args.log_level,
-        log_config=log_config,
-        timeout_graceful_shutdown=30,
-    )
+    # Several workers share their metrics through prometheus-client's multiprocess files: a fresh,
+    # empty folder per run (so no count of an earlier run survives), set before any worker starts.
+    metrics_dir = tempfile.mkdtemp(prefix="larpose-metrics-") if settings.workers > 1 else None
+    if metrics_dir is not None:
+        os.environ[MULTIPROC_ENV] = metrics_dir
+    try:
+        uvicorn.run(
+            "service.app:create_app_from_env",
+            factory=True,
+            host=settings.host,
+            port=settings.port,
+            workers=settings.workers,
+            log_level=args.log_level,
+            log_config=log_config,
+            timeout_graceful_shutdown=30,
+        )
+    finally:
+        if metrics_dir is not None:
+            shutil.rmtree(metrics_dir, ignore_errors=True)
     return 0

@@ -1,17 +1,21 @@
 """Prometheus metrics (one CollectorRegistry per app) and process memory figures.
 
 Metric names follow Prometheus practice: base units (seconds, bytes), ``_total`` for counters.
-With several uvicorn workers each worker keeps its own registry, so a scrape sees the worker
-that answered it (no multiprocess mode).
+With several uvicorn workers, ``larpose serve`` sets ``PROMETHEUS_MULTIPROC_DIR`` before any
+worker imports prometheus-client (its multiprocess mode): every worker writes its values to files
+there, and a scrape of any worker reports the sum over all of them (gauges: the sum over live
+workers). That mode has no per-process collector, so ``process_*`` metrics appear only with one
+worker.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 from dataclasses import dataclass
 
 import psutil
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest, multiprocess
 from prometheus_client.process_collector import ProcessCollector
 
 from service.pipeline import StageTimings
@@ -20,22 +24,32 @@ STAGES = ("decode", "preprocess", "apr", "image_encode", "refine", "total")
 _LATENCY_BUCKETS_S = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 
 
+MULTIPROC_ENV = "PROMETHEUS_MULTIPROC_DIR"
+
+
 class ServiceMetrics:
     """The service's collectors, registered on a private registry (two apps never clash)."""
 
     def __init__(self) -> None:
+        self.multiprocess_dir = os.environ.get(MULTIPROC_ENV) or None
         self.registry = CollectorRegistry(auto_describe=True)
-        ProcessCollector(registry=self.registry)
+        if self.multiprocess_dir is None:
+            ProcessCollector(registry=self.registry)
         self.requests = Counter(
             "larpose_http_requests", "HTTP requests answered, by route template, method and status",
             ("route", "method", "status"), registry=self.registry,
         )
         self.in_flight = Gauge(
-            "larpose_http_requests_in_flight", "HTTP requests being handled now", registry=self.registry
+            "larpose_http_requests_in_flight", "HTTP requests being handled now", registry=self.registry,
+            multiprocess_mode="livesum",
         )
         self.inference_in_use = Gauge(
             "larpose_inference_slots_in_use", "requests admitted by the inference gate (running or waiting)",
-            registry=self.registry,
+            registry=self.registry, multiprocess_mode="livesum",
+        )
+        self.workers_ready = Gauge(
+            "larpose_workers_ready", "worker processes that loaded the bundle and warmed up",
+            registry=self.registry, multiprocess_mode="livesum",
         )
         self.stage_seconds = Histogram(
             "larpose_stage_duration_seconds",
@@ -46,7 +60,23 @@ class ServiceMetrics:
             "larpose_rejections", "requests answered with a problem document, by its code",
             ("reason",), registry=self.registry,
         )
-        self.bundle = Info("larpose_bundle", "the model bundle being served", registry=self.registry)
+        self.bundle = Gauge(
+            "larpose_bundle_info", "the model bundle being served (value 1)", ("bundle_id", "visual_encoder", "scenes"),
+            registry=self.registry, multiprocess_mode="max",
+        )
+
+    def exposition(self) -> bytes:
+        """The text exposition of this worker's registry, or of all workers' files in multiprocess mode."""
+        if self.multiprocess_dir is None:
+            return generate_latest(self.registry)
+        registry = CollectorRegistry()
+        multiprocess.MultiProcessCollector(registry, path=self.multiprocess_dir)
+        return generate_latest(registry)
+
+    def worker_exited(self) -> None:
+        """Drop this process's live gauges from the multiprocess files (a no-op with one worker)."""
+        if self.multiprocess_dir is not None:
+            multiprocess.mark_process_dead(os.getpid(), self.multiprocess_dir)
 
     def observe_stages(self, timings: StageTimings, decode_ms: float) -> None:
         """One request's stage latencies (decode measured by the route, the rest by the Localizer)."""

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Response
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST
 
 from service.deps import ServiceDep
 
@@ -13,5 +13,6 @@ router = APIRouter(tags=["metrics"])
 @router.get("/metrics", response_class=Response)
 async def metrics(service: ServiceDep) -> Response:
     """Requests by route and status, per-stage latency histograms (seconds), requests in flight,
-    inference slots in use, rejections by problem code, process metrics, bundle info."""
-    return Response(generate_latest(service.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+    inference slots in use, workers ready, rejections by problem code, bundle info, and (one
+    worker only) process metrics. With several workers: the sum over all of them."""
+    return Response(service.metrics.exposition(), media_type=CONTENT_TYPE_LATEST)

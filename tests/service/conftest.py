@@ -318,3 +318,14 @@ def larpose_serve(bundle_dir: Path, *flags: str, ready_timeout_s: float = 90) ->
         except subprocess.TimeoutExpired:
             server.kill()
             server.communicate()
+
+
+def metric_samples(text: str) -> dict[tuple[str, tuple], float]:
+    """{(sample name, sorted label items): value} of a Prometheus text exposition."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    return {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for family in text_string_to_metric_families(text)
+        for s in family.samples
+    }

@@ -3,22 +3,13 @@
 import json
 
 import pytest
-from prometheus_client.parser import text_string_to_metric_families
 
 from larpose.bundle import BundleManifest
-from tests.service.conftest import make_settings, running_app
+from tests.service.conftest import make_settings, metric_samples, running_app
 
 pytestmark = pytest.mark.anyio
 
 PNG = {"content-type": "image/png"}
-
-
-def _samples(text: str) -> dict[tuple[str, tuple], float]:
-    return {
-        (s.name, tuple(sorted(s.labels.items()))): s.value
-        for family in text_string_to_metric_families(text)
-        for s in family.samples
-    }
 
 
 async def test_health_routes(shared_app):
@@ -75,10 +66,10 @@ async def test_openapi_documents_units(shared_app):
 
 async def test_metrics_count_requests_and_stages(shared_app, sample_png):
     c = shared_app.client
-    before = _samples((await c.get("/metrics")).text)
+    before = metric_samples((await c.get("/metrics")).text)
     assert (await c.post("/v1/localize", params={"iterations": 3}, content=sample_png, headers=PNG)).status_code == 200
     assert (await c.post("/v1/localize", params={"scene": "nope"}, content=b"x", headers=PNG)).status_code == 422
-    after = _samples((await c.get("/metrics")).text)
+    after = metric_samples((await c.get("/metrics")).text)
 
     def delta(name, **labels):
         key = (name, tuple(sorted(labels.items())))
@@ -96,12 +87,13 @@ async def test_metrics_count_requests_and_stages(shared_app, sample_png):
     assert after[("process_resident_memory_bytes", ())] > 0
     bundle_id = shared_app.service.localizer.manifest.bundle_id
     assert any(name == "larpose_bundle_info" and ("bundle_id", bundle_id) in labels for name, labels in after)
+    assert after[("larpose_workers_ready", ())] == 1
 
 
 async def test_two_apps_have_separate_registries(shared_app, tiny_bundle, sample_png):
     async with running_app(make_settings(tiny_bundle, warmup_runs=0)) as other:
         assert (await other.client.post("/v1/localize", content=sample_png, headers=PNG)).status_code == 200
-        samples = _samples((await other.client.get("/metrics")).text)
+        samples = metric_samples((await other.client.get("/metrics")).text)
     key = ("larpose_http_requests_total", (("method", "POST"), ("route", "/v1/localize"), ("status", "200")))
     assert samples[key] == 1
 
