@@ -35,7 +35,7 @@ _FLAGS = (
     ("--benchmark-max-repeats", "benchmark_max_repeats", int, "largest repeats per benchmark call (default 200)"),
     ("--max-batch", "max_batch", int, "most images in one OIP v2 inference request (default 8)"),
     ("--converged-max-step-m", "converged_max_step_m", float,
-     "converged when the last refinement step moved the camera by at most this many metres (default 0.02)"),
+     "converged when the last refinement step moved the camera by at most this many metres (default 0.05)"),
     ("--converged-max-step-deg", "converged_max_step_deg", float,
      "... and turned it by at most this many degrees (default 1.0)"),
 )

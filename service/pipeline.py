@@ -81,7 +81,7 @@ class StageTimings:
 class ConvergenceRule:
     """A refinement counts as converged when its last step moved the pose by at most both limits."""
 
-    max_step_m: float = 0.02
+    max_step_m: float = 0.05
     max_step_deg: float = 1.0
 
     def converged(self, last_step_m: float, last_step_deg: float) -> bool:

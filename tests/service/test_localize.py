@@ -68,7 +68,7 @@ async def test_prior_pose_is_the_start_and_the_apr_pose_stays(shared_app, locali
     assert convergence["last_step_m"] == pytest.approx(expected.last_step_m)
     assert convergence["last_step_deg"] == pytest.approx(expected.last_step_deg)
     assert convergence["converged"] == expected.converged
-    assert (convergence["max_step_m"], convergence["max_step_deg"]) == (0.02, 1.0)
+    assert (convergence["max_step_m"], convergence["max_step_deg"]) == (0.05, 1.0)
 
 
 async def test_iterations_zero_is_the_apr_pose(shared_app, sample_png):
