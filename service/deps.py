@@ -90,11 +90,15 @@ def resolve_scene(
     ] = None,
 ) -> str | None:
     """The requested scene name, checked against the bundle; 422 unknown_scene otherwise."""
+    check_scene(service, scene)
+    return scene
+
+
+def check_scene(service: ServiceState, scene: str | None) -> None:
     if scene is not None and scene not in service.localizer.scenes:
         raise ProblemError(
             "unknown_scene", f"unknown scene {scene!r}; known scenes: {', '.join(service.localizer.scenes)}"
         )
-    return scene
 
 
 def parse_prior_pose(text: str) -> np.ndarray:

@@ -9,11 +9,12 @@ from fastapi import APIRouter, Request, Response
 
 from larpose.pose import normalize_pose
 from service import oip
-from service.deps import ServiceDep, check_iterations
+from service.deps import ServiceDep, check_iterations, check_scene
 from service.imaging import ImageDecodeError, decode_image
 from service.pipeline import LocalizationResult
 from service.problems import ProblemError, problem_responses
 from service.routers.model import MODEL_NAME, MODEL_VERSION, check_model
+from service.state import ServiceState
 
 router = APIRouter(tags=["inference"])
 
@@ -48,20 +49,32 @@ def _vector(pose) -> list[float]:
 
 
 @router.post("/v2/models/{name}/infer", openapi_extra=_OPENAPI, response_class=Response, responses=_PROBLEMS)
-@router.post("/v2/models/{name}/versions/{version}/infer", openapi_extra=_OPENAPI, response_class=Response,
-             responses=_PROBLEMS)
-async def infer(name: str, request: Request, service: ServiceDep, version: str | None = None) -> Response:
+async def infer(name: str, request: Request, service: ServiceDep) -> Response:
     """OIP v2 inference of B images in one batched pass. Outputs, each with B rows: `pose` and
     `apr_pose` FP32 [B, 7] (x, y, z in metres, world frame; qw, qx, qy, qz camera-to-world), `scene_id`
     INT64 [B], `scene_confidence` FP32 [B] (the APR's probability of that scene)."""
+    return await _infer(name, None, request, service)
+
+
+@router.post("/v2/models/{name}/versions/{version}/infer", openapi_extra=_OPENAPI, response_class=Response,
+             responses=_PROBLEMS)
+async def infer_version(name: str, version: str, request: Request, service: ServiceDep) -> Response:
+    """The same as ``/v2/models/{name}/infer`` for the one advertised version, "1"."""
+    return await _infer(name, version, request, service)
+
+
+async def _infer(name: str, version: str | None, request: Request, service: ServiceState) -> Response:
     check_model(name, version)
+    encoding = request.headers.get("content-encoding", "identity").strip().lower()
+    if encoding != "identity":
+        raise ProblemError("invalid_inference_request", f"Content-Encoding {encoding[:40]!r} is not accepted: send "
+                                                        "the request uncompressed")
     settings, localizer = service.settings, service.localizer
     req = oip.parse_request(await request.body(), request.headers.get(oip.HEADER_LENGTH), settings.max_batch)
     iterations = _parameter(req.parameters, "iterations", int, service.default_iterations)
     check_iterations(service, iterations)
     scene = _parameter(req.parameters, "scene", str, None)
-    if scene is not None and scene not in localizer.scenes:
-        raise ProblemError("unknown_scene", f"unknown scene {scene!r}; known scenes: {', '.join(localizer.scenes)}")
+    check_scene(service, scene)
     if req.prior_poses is not None:
         for i, row in enumerate(req.prior_poses):
             try:

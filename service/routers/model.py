@@ -11,6 +11,7 @@ from larpose.bundle import BundleManifest
 from service.deps import ServiceDep
 from service.oip import OUTPUTS
 from service.problems import ProblemError, problem_responses
+from service.state import ServiceState
 
 router = APIRouter(tags=["model"])
 MODEL_NAME = "larpose"
@@ -41,12 +42,21 @@ def check_model(name: str, version: str | None = None) -> None:
 
 
 @router.get("/v2/models/{name}", responses=problem_responses("not_found"))
-@router.get("/v2/models/{name}/versions/{version}", responses=problem_responses("not_found"))
-async def model_metadata(name: str, service: ServiceDep, version: str | None = None) -> dict[str, Any]:
+async def model_metadata(name: str, service: ServiceDep) -> dict[str, Any]:
     """OIP v2 model metadata: the inference inputs and outputs, -1 = the batch dimension B (at most
     ``max_batch``). Inputs: `image` BYTES [B] (encoded JPEG/PNG/WEBP), optional `prior_pose` FP32 [B, 7].
     Outputs: `pose`, `apr_pose` FP32 [B, 7] (x, y, z metres in the world frame; qw, qx, qy, qz
     camera-to-world), `scene_id` INT64 [B], `scene_confidence` FP32 [B]. ``bundle_id`` identifies the graphs."""
+    return _metadata(name, None, service)
+
+
+@router.get("/v2/models/{name}/versions/{version}", responses=problem_responses("not_found"))
+async def model_version_metadata(name: str, version: str, service: ServiceDep) -> dict[str, Any]:
+    """The same as ``/v2/models/{name}`` for the one advertised version, "1"."""
+    return _metadata(name, version, service)
+
+
+def _metadata(name: str, version: str | None, service: ServiceState) -> dict[str, Any]:
     check_model(name, version)
     return {
         "name": MODEL_NAME,
@@ -62,9 +72,15 @@ async def model_metadata(name: str, service: ServiceDep, version: str | None = N
 
 
 @router.get("/v2/models/{name}/ready", response_class=Response, responses=problem_responses("not_found"))
+async def model_ready(name: str, service: ServiceDep) -> Response:
+    """200 (empty body) when the model is ready, 503 otherwise; 404 for another name (OIP v2)."""
+    check_model(name)
+    return Response(status_code=200 if service.ready else 503)
+
+
 @router.get("/v2/models/{name}/versions/{version}/ready", response_class=Response,
             responses=problem_responses("not_found"))
-async def model_ready(name: str, service: ServiceDep, version: str | None = None) -> Response:
-    """200 (empty body) when the model is ready, 503 otherwise; 404 for another name or version (OIP v2)."""
+async def model_version_ready(name: str, version: str, service: ServiceDep) -> Response:
+    """The same as ``/v2/models/{name}/ready`` for the one advertised version, "1"."""
     check_model(name, version)
     return Response(status_code=200 if service.ready else 503)

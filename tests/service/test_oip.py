@@ -187,6 +187,8 @@ EDGE_CASES = {
     "iterations not an integer": (
         dict(json={"inputs": [{"name": "image", "datatype": "BYTES", "shape": [1], "data": ["AAAA"]}],
                    "parameters": {"iterations": "3"}}), "parameter 'iterations' must be a int"),
+    "compressed body": (dict(content=b"\x1f\x8b", headers={"content-encoding": "gzip"}),
+                        "Content-Encoding 'gzip' is not accepted"),
     "unknown output": (dict(json={"inputs": [{"name": "image", "datatype": "BYTES", "shape": [1], "data": ["AAAA"]}],
                                   "outputs": [{"name": "depth"}]}), "unknown output 'depth'"),
 }
@@ -200,6 +202,15 @@ async def test_malformed_requests_are_400_problems_with_an_error_member(shared_a
     assert r.status_code == 400, r.text
     assert r.json()["code"] == "invalid_inference_request"
     assert message in r.json()["error"]
+
+
+@pytest.mark.anyio
+async def test_openapi_documents_the_inference_tensors_with_units(shared_app):
+    schema = (await shared_app.client.get("/openapi.json")).json()
+    for path in ("/v2/models/{name}/infer", "/v2/models/{name}/versions/{version}/infer"):
+        body = schema["paths"][path]["post"]["requestBody"]["description"]
+        assert "image" in body and "prior_pose" in body and "metres" in body and "camera-to-world" in body
+        assert "400" in schema["paths"][path]["post"]["responses"]
 
 
 @pytest.mark.anyio
