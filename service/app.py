@@ -22,7 +22,7 @@ from larpose.errors import LarposeError
 from service.middleware import BodySizeLimitMiddleware, MetricsMiddleware, RequestIdMiddleware
 from service.pipeline import Localizer
 from service.problems import install_problem_handlers
-from service.routers import benchmark, health, localize, metrics, model
+from service.routers import benchmark, health, infer, localize, metrics, model
 from service.settings import Settings
 from service.state import InferenceGate, ServiceState, max_iterations
 from service.telemetry import ServiceMetrics
@@ -36,7 +36,9 @@ def _lifespan(settings: Settings):
         threads = settings.intra_op_threads()
         log.info("loading bundle %s (%d onnxruntime threads per session)", settings.bundle_dir, threads)
         try:
-            localizer = await anyio.to_thread.run_sync(Localizer.from_bundle, settings.bundle_dir, threads)
+            localizer = await anyio.to_thread.run_sync(
+                Localizer.from_bundle, settings.bundle_dir, threads, True, settings.convergence()
+            )
         except LarposeError as exc:
             log.error("refusing to start: %s", exc)
             raise
@@ -48,17 +50,19 @@ def _lifespan(settings: Settings):
             limiter=anyio.CapacityLimiter(settings.inference_concurrency),
         )
         manifest = localizer.manifest
-        service.metrics.bundle.info({"bundle_id": manifest.bundle_id, "visual_encoder": manifest.visual_encoder,
-                                     "scenes": str(len(manifest.scenes))})
+        service.metrics.bundle.labels(manifest.bundle_id, manifest.visual_encoder, str(len(manifest.scenes))).set(1)
         await anyio.to_thread.run_sync(localizer.warm_up, settings.warmup_runs, service.default_iterations)
         if not settings.is_loopback() and settings.benchmark_token is None:
             log.warning("listening on %s without LARPOSE_BENCHMARK_TOKEN: /v1/benchmark is disabled", settings.host)
         service.ready = True
+        service.metrics.workers_ready.inc()
         log.info("ready: bundle %s, scenes %s", manifest.bundle_id, ", ".join(manifest.scenes))
         try:
             yield {"service": service}
         finally:
             service.ready = False
+            service.metrics.workers_ready.dec()
+            service.metrics.worker_exited()
 
     return lifespan
 
@@ -82,7 +86,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                        body_timeout_s=settings.body_timeout_s)
     app.add_middleware(MetricsMiddleware)
     app.add_middleware(RequestIdMiddleware)
-    for router in (localize.router, benchmark.router, health.router, model.router, metrics.router):
+    for router in (localize.router, infer.router, benchmark.router, health.router, model.router, metrics.router):
         app.include_router(router)
     _bounds_in_openapi(app, settings)
     return app

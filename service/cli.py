@@ -14,8 +14,10 @@ import copy
 import functools
 import importlib.util
 import os
+import shutil
 import signal
 import sys
+import tempfile
 from pathlib import Path
 
 from larpose.errors import MissingExtraError
@@ -40,6 +42,11 @@ _FLAGS = (
     ("--max-queued", "max_queued", int, "requests waiting for a slot before 503 (default 2)"),
     ("--warmup-runs", "warmup_runs", int, "pipeline runs before reporting ready (default 2)"),
     ("--benchmark-max-repeats", "benchmark_max_repeats", int, "largest repeats per benchmark call (default 200)"),
+    ("--max-batch", "max_batch", int, "most images in one OIP v2 inference request (default 8)"),
+    ("--converged-max-step-m", "converged_max_step_m", float,
+     "converged when the last refinement step moved the camera by at most this many metres (default 0.05)"),
+    ("--converged-max-step-deg", "converged_max_step_deg", float,
+     "... and turned it by at most this many degrees (default 1.0)"),
 )
 
 
@@ -68,6 +75,7 @@ def _serve(args: argparse.Namespace) -> int:
     from larpose.bundle import load_manifest
     from service.protocol import HeaderTimeoutH11Protocol
     from service.settings import Settings
+    from service.telemetry import MULTIPROC_ENV
 
     overrides = {field: getattr(args, field) for _, field, _, _ in _FLAGS if getattr(args, field) is not None}
     settings = Settings(**overrides)
@@ -81,17 +89,26 @@ def _serve(args: argparse.Namespace) -> int:
     log_config["loggers"]["service"] = {"handlers": ["default"], "level": args.log_level.upper(), "propagate": False}
     # uvicorn drains, then re-raises the SIGTERM it caught: exit 0 after that clean drain, not 143.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
-    uvicorn.run(
-        "service.app:create_app_from_env",
-        factory=True,
-        host=settings.host,
-        port=settings.port,
-        workers=settings.workers,
-        log_level=args.log_level,
-        log_config=log_config,
-        http=functools.partial(HeaderTimeoutH11Protocol, header_timeout_s=settings.header_timeout_s),
-        timeout_keep_alive=settings.keep_alive_timeout_s,
-        limit_concurrency=settings.max_connections,
-        timeout_graceful_shutdown=settings.shutdown_timeout_s,
-    )
+    # Several workers share their metrics through prometheus-client's multiprocess files: a fresh,
+    # empty folder per run (so no count of an earlier run survives), set before any worker starts.
+    metrics_dir = tempfile.mkdtemp(prefix="larpose-metrics-") if settings.workers > 1 else None
+    if metrics_dir is not None:
+        os.environ[MULTIPROC_ENV] = metrics_dir
+    try:
+        uvicorn.run(
+            "service.app:create_app_from_env",
+            factory=True,
+            host=settings.host,
+            port=settings.port,
+            workers=settings.workers,
+            log_level=args.log_level,
+            log_config=log_config,
+            http=functools.partial(HeaderTimeoutH11Protocol, header_timeout_s=settings.header_timeout_s),
+            timeout_keep_alive=settings.keep_alive_timeout_s,
+            limit_concurrency=settings.max_connections,
+            timeout_graceful_shutdown=settings.shutdown_timeout_s,
+        )
+    finally:
+        if metrics_dir is not None:
+            shutil.rmtree(metrics_dir, ignore_errors=True)
     return 0

@@ -29,6 +29,8 @@ log = logging.getLogger(__name__)
 
 CODES: dict[str, tuple[int, str]] = {
     "bad_request": (400, "Malformed request"),
+    "invalid_inference_request": (400, "Malformed inference request"),
+    "batch_too_large": (400, "Too many images in one request"),
     "unauthorized": (401, "Missing or wrong bearer token"),
     "benchmark_disabled": (403, "Benchmark disabled"),
     "cross_origin": (403, "Cross-origin request refused"),
@@ -47,6 +49,7 @@ CODES: dict[str, tuple[int, str]] = {
     "aspect_ratio_too_large": (422, "Image too elongated"),
     "iterations_out_of_range": (422, "Iterations out of range"),
     "unknown_scene": (422, "Unknown scene"),
+    "invalid_prior_pose": (422, "Invalid prior pose"),
     "overloaded": (503, "Server busy"),
     "benchmark_busy": (503, "A benchmark is already running"),
     "not_ready": (503, "Not ready"),

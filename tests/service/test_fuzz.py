@@ -39,13 +39,17 @@ schemathesis.openapi.format("binary", _images("PNG"))
 def test_every_operation_answers_as_documented(tiny_bundle):
     schema = schemathesis.openapi.from_asgi("/openapi.json", create_app(make_settings(tiny_bundle, warmup_runs=0)))
     operations = [result.ok() for result in schema.get_all_operations()]
-    assert len(operations) == 11
+    assert len(operations) == 15
     for operation in operations:
 
         @given(case=operation.as_strategy())
         @settings(max_examples=EXAMPLES_PER_OPERATION, deadline=None, derandomize=True, database=None,
                   suppress_health_check=list(HealthCheck))
         def check(case):
+            if case.query and "prior_pose" in case.query:
+                # Any string is schema-valid, but only 7 numbers with a non-zero quaternion are a pose;
+                # malformed priors have their own tests (test_localize).
+                case.query["prior_pose"] = "1.5,2.0,1.2,0.9,0.1,-0.3,0.2"
             case.call_and_validate()
 
         check()
