@@ -84,10 +84,10 @@ def evaluate_bundle(bundle_dir: str | Path, data_dir: str | Path, split: str = "
     estimates, timings = localize_split(localizer, data_dir, split, iterations)
     labels = load_split(data_dir, split)
     truth = labels.scene_ids(scene_list)
-    if baselines_cache is not None:
-        estimates.update(_baselines(baselines_cache, data_dir, split, scene_list, estimates["scene"]))
+    baselines = {} if baselines_cache is None else _baselines(baselines_cache, data_dir, split, scene_list,
+                                                              estimates["scene"])
     methods = {}
-    for name, pose in estimates.items():
+    for name, pose in (estimates | baselines).items():
         if name == "scene":
             continue
         pos, rot = pose_errors(pose[:, :3], pose[:, 3:], labels.t, labels.q)

@@ -21,7 +21,7 @@ import onnxruntime as ort
 from PIL import Image
 
 from bench.timing import RunTimings
-from larpose.bundle import GRAPH_IO, BundleManifest
+from larpose.bundle import MEMORY, BundleManifest, graph_io
 from larpose.preprocess import preprocess_image
 from service.pipeline import Localizer, session_options
 
@@ -58,20 +58,21 @@ class GraphSessions:
         }
 
     def _run(self, name: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
-        return self._sessions[name].run(list(GRAPH_IO[name][1]), feeds)
+        return self._sessions[name].run(list(graph_io(self.manifest.visual_encoder)[name][1]), feeds)
 
-    def _image_latents(self, x_b3hw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Every scene's image latents (B, S, d) x2: the APR's ("shared") or the image encoder's ("paper")."""
+    def _image_latents(self, x_b3hw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Every scene's image latents (B, S, d) x2, the APR's ("shared", "tokens", with its image
+        tokens (B, M, d)) or the image encoder's ("paper"; no tokens)."""
         if self.manifest.visual_encoder == "paper":
             latent_x_all, latent_q_all = self._run("image_encoder", {"image": x_b3hw})
-        else:
-            _, _, latent_x_all, latent_q_all = self._run("apr", {"image": x_b3hw})
-        return latent_x_all, latent_q_all
+            return latent_x_all, latent_q_all, None
+        _, _, latent_x_all, latent_q_all, *memory = self._run("apr", {"image": x_b3hw})
+        return latent_x_all, latent_q_all, memory[0] if memory else None
 
     def _refine(self, latent_x_bd: np.ndarray, latent_q_bd: np.ndarray, pose_b7: np.ndarray,
-                scene_b: np.ndarray) -> np.ndarray:
-        refined_b7, _ = self._run("refine_step", {"latent_x": latent_x_bd, "latent_q": latent_q_bd,
-                                                  "pose": pose_b7, "scene": scene_b})
+                scene_b: np.ndarray, memory: np.ndarray | None) -> np.ndarray:
+        feeds = {"latent_x": latent_x_bd, "latent_q": latent_q_bd, "pose": pose_b7, "scene": scene_b}
+        refined_b7, _ = self._run("refine_step", feeds | ({MEMORY: memory} if memory is not None else {}))
         return refined_b7
 
     def naive(self, image: Image.Image, iterations: int) -> tuple[np.ndarray, RunTimings]:
@@ -82,7 +83,7 @@ class GraphSessions:
         start = time.perf_counter()
         x_b3hw = preprocess_image(image, self.manifest.preprocess)[None]
         after_pre = time.perf_counter()
-        scene_logp, pose_all, _, _ = self._run("apr", {"image": x_b3hw})
+        scene_logp, pose_all, *_ = self._run("apr", {"image": x_b3hw})
         after_apr = time.perf_counter()
         scene_id = int(np.argmax(scene_logp[0]))
         scene_b = np.array([scene_id], dtype=np.int64)
@@ -90,10 +91,10 @@ class GraphSessions:
         reencode_ms, refine_ms = [], []
         for _ in range(iterations):
             t0 = time.perf_counter()
-            latent_x_all, latent_q_all = self._image_latents(x_b3hw)
+            latent_x_all, latent_q_all, memory = self._image_latents(x_b3hw)
             t1 = time.perf_counter()
             pose_b7 = self._refine(np.ascontiguousarray(latent_x_all[:, scene_id]),
-                                   np.ascontiguousarray(latent_q_all[:, scene_id]), pose_b7, scene_b)
+                                   np.ascontiguousarray(latent_q_all[:, scene_id]), pose_b7, scene_b, memory)
             t2 = time.perf_counter()
             reencode_ms.append((t1 - t0) * 1e3)
             refine_ms.append((t2 - t1) * 1e3)
@@ -108,7 +109,8 @@ class GraphSessions:
         Stages: apr, image_encode ("paper" and iterations > 0), refine_step (per iteration), total.
         """
         start = time.perf_counter()
-        scene_logp, pose_all, latent_x_all, latent_q_all = self._run("apr", {"image": x_b3hw})
+        scene_logp, pose_all, latent_x_all, latent_q_all, *memory = self._run("apr", {"image": x_b3hw})
+        memory = memory[0] if memory else None
         after_apr = time.perf_counter()
         rows = np.arange(len(x_b3hw))
         scene_b = np.argmax(scene_logp, axis=1).astype(np.int64)
@@ -117,13 +119,13 @@ class GraphSessions:
         refine_ms = []
         if iterations > 0:
             if self.manifest.visual_encoder == "paper":
-                latent_x_all, latent_q_all = self._image_latents(x_b3hw)
+                latent_x_all, latent_q_all, memory = self._image_latents(x_b3hw)
                 timings["image_encode"] = (time.perf_counter() - after_apr) * 1e3
             latent_x_bd = np.ascontiguousarray(latent_x_all[rows, scene_b])
             latent_q_bd = np.ascontiguousarray(latent_q_all[rows, scene_b])
             for _ in range(iterations):
                 t0 = time.perf_counter()
-                pose_b7 = self._refine(latent_x_bd, latent_q_bd, pose_b7, scene_b)
+                pose_b7 = self._refine(latent_x_bd, latent_q_bd, pose_b7, scene_b, memory)
                 refine_ms.append((time.perf_counter() - t0) * 1e3)
         timings["refine_step"] = refine_ms
         timings["total"] = (time.perf_counter() - start) * 1e3

@@ -38,6 +38,7 @@ from tqdm import tqdm
 import larpose
 from larpose.bundle import (
     POSE_CONVENTION,
+    graph_io,
     BundleManifest,
     DatasetInfo,
     Preprocess,
@@ -49,7 +50,7 @@ from larpose.bundle import (
 from larpose.data.index import load_split
 from larpose.data.labels_csv import LabelTable
 from larpose.errors import BundleError, CheckpointError, DatasetFormatError
-from export.graphs import GRAPHS, build_graphs
+from export.graphs import build_graphs
 from export.quantize import QUANTIZE_MODES, quantize_bundle, utc_now
 from export.signature import graph_signature, opset_of
 from models import pose_torch
@@ -135,9 +136,10 @@ def pick_samples(labels: LabelTable, scenes: Sequence[str], per_scene: int) -> n
     return np.asarray(rows, dtype=np.int64)
 
 
-def export_graph(module: torch.nn.Module, name: str, example: tuple[torch.Tensor, ...], path: Path) -> Path:
+def export_graph(module: torch.nn.Module, name: str, example: tuple[torch.Tensor, ...], path: Path,
+                 visual_encoder: str) -> Path:
     """Export one wrapper to `path` (weights inside the file), batch dimension dynamic."""
-    inputs, outputs = GRAPHS[name]
+    inputs, outputs = graph_io(visual_encoder)[name]
     batch = torch.export.Dim(BATCH_DIM)
     loggers = [logging.getLogger(logger_name) for logger_name in _QUIET_LOGGERS]
     levels = [logger.level for logger in loggers]
@@ -164,9 +166,10 @@ def export_graph(module: torch.nn.Module, name: str, example: tuple[torch.Tensor
     return path
 
 
-def check_graph(path: Path, name: str, module: torch.nn.Module, example: tuple[torch.Tensor, ...]) -> float:
+def check_graph(path: Path, name: str, module: torch.nn.Module, example: tuple[torch.Tensor, ...],
+                visual_encoder: str) -> float:
     """Max |onnxruntime - torch| over the outputs; BundleError beyond CHECK_RTOL / CHECK_ATOL."""
-    inputs, outputs = GRAPHS[name]
+    inputs, outputs = graph_io(visual_encoder)[name]
     with torch.no_grad():
         expected = [t.numpy() for t in module(*example)]
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
@@ -185,10 +188,13 @@ def check_graph(path: Path, name: str, module: torch.nn.Module, example: tuple[t
 def example_inputs(run: Run, images_b3hw: torch.Tensor, scene_b: torch.Tensor) -> dict[str, tuple[torch.Tensor, ...]]:
     """Real inputs of every graph: the images, and the APR's latents and pose of the true scene."""
     with torch.no_grad():
-        out = run.apr(images_b3hw, scene_b)
+        latents = run.apr.encode(images_b3hw)
+        out = run.apr.decode(latents, scene_b)
     t_b3, q_b4 = pose_torch.split_pose(out.pose)
     pose_b7 = pose_torch.join_pose(t_b3, pose_torch.normalize_quat(q_b4))
-    examples = {"apr": (images_b3hw,), "refine_step": (out.latent_x, out.latent_q, pose_b7, scene_b)}
+    refine = (out.latent_x, out.latent_q, pose_b7, scene_b)
+    examples = {"apr": (images_b3hw,),
+                "refine_step": refine + (latents.memory,) if run.rpr.config.uses_memory else refine}
     if run.rpr.visual_encoder is not None:
         examples["image_encoder"] = (images_b3hw,)
     return examples
@@ -278,10 +284,11 @@ def main(
         specs = {}
         for name, module in tqdm(graphs.items(), desc="export", unit="graph"):
             t0 = time.perf_counter()
-            path = export_graph(module, name, examples[name], tmp / f"{name}.onnx")
+            mode = run.rpr.config.visual_encoder
+            path = export_graph(module, name, examples[name], tmp / f"{name}.onnx", mode)
             if opset_of(path) != OPSET:
                 raise BundleError(path, f"the exporter wrote opset {opset_of(path)}, not {OPSET}")
-            diff = check_graph(path, name, module, examples[name])
+            diff = check_graph(path, name, module, examples[name], mode)
             log.info("%s: exported in %.1f s, %.1f MB, max |onnxruntime - torch| %.2g",
                      name, time.perf_counter() - t0, path.stat().st_size / 1e6, diff)
             specs[name] = graph_spec(tmp, path.name, *graph_signature(path))

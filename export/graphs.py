@@ -1,7 +1,7 @@
 """The bundle's graphs as thin nn.Modules over the models' own methods (nothing re-implemented).
 
 Each wrapper's forward takes and returns plain tensors in the order of the bundle contract
-(``larpose.bundle``); ``GRAPHS`` names their inputs and outputs, which become the ONNX names.
+(``larpose.bundle.graph_io``), whose names become the ONNX names.
 
 - ``APRGraph``: image (B, 3, H, W) -> scene_logp (B, S), pose_all (B, S, 7) with q unit and
   w >= 0, latent_x_all, latent_q_all (B, S, d) (``MSTransformer.encode`` and ``pose_all``).
@@ -11,6 +11,8 @@ Each wrapper's forward takes and returns plain tensors in the order of the bundl
   refined_pose (B, 7) (q unit, w >= 0) and rel_pose (B, 7), the raw relative pose from the query
   camera to the input pose (``PAERPR.refine_step_with_relative``: PAE, encoder, heads and the
   pose update). The output is not named "pose": ONNX forbids an output named like an input.
+- "tokens" mode: the APR graph also returns ``memory`` (B, M, d), its image tokens, and the refine
+  step takes it as a fifth input.
 """
 
 from __future__ import annotations
@@ -22,24 +24,20 @@ from models import pose_torch
 from models.ms_transformer import MSTransformer
 from models.pae_rpr import PAERPR
 
-GRAPHS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "apr": (("image",), ("scene_logp", "pose_all", "latent_x_all", "latent_q_all")),
-    "image_encoder": (("image",), ("latent_x_all", "latent_q_all")),
-    "refine_step": (("latent_x", "latent_q", "pose", "scene"), ("refined_pose", "rel_pose")),
-}
-"""Graph name -> (input names, output names), in forward order."""
 
 
 class APRGraph(nn.Module):
-    def __init__(self, apr: MSTransformer):
+    def __init__(self, apr: MSTransformer, with_memory: bool = False):
         super().__init__()
         self.apr = apr
+        self.with_memory = with_memory
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
         latents = self.apr.encode(image)
         t_bs3, q_bs4 = pose_torch.split_pose(self.apr.pose_all(latents))
         pose_all = pose_torch.join_pose(t_bs3, pose_torch.normalize_quat(q_bs4))
-        return latents.scene_logp, pose_all, latents.latent_x_all, latents.latent_q_all
+        out = (latents.scene_logp, pose_all, latents.latent_x_all, latents.latent_q_all)
+        return out + (latents.memory,) if self.with_memory else out
 
 
 class ImageEncoderGraph(nn.Module):
@@ -60,13 +58,13 @@ class RefineStepGraph(nn.Module):
         self.rpr = rpr
 
     def forward(self, latent_x: torch.Tensor, latent_q: torch.Tensor, pose: torch.Tensor,
-                scene: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.rpr.refine_step_with_relative(latent_x, latent_q, pose, scene)
+                scene: torch.Tensor, memory: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.rpr.refine_step_with_relative(latent_x, latent_q, pose, scene, memory)
 
 
 def build_graphs(apr: MSTransformer, rpr: PAERPR) -> dict[str, nn.Module]:
     """The wrappers a bundle needs, in eval mode: apr, [image_encoder,] refine_step."""
-    graphs: dict[str, nn.Module] = {"apr": APRGraph(apr)}
+    graphs: dict[str, nn.Module] = {"apr": APRGraph(apr, with_memory=rpr.config.uses_memory)}
     if rpr.visual_encoder is not None:
         graphs["image_encoder"] = ImageEncoderGraph(rpr)
     graphs["refine_step"] = RefineStepGraph(rpr)

@@ -9,6 +9,9 @@ lists and a few sample images::
     image_encoder.onnx     (visual_encoder == "paper" only) image -> latent_x_all, latent_q_all
     refine_step.onnx       latent_x, latent_q [batch,256], pose [batch,7], scene int64 [batch]
                            -> refined_pose [batch,7] (q unit, w >= 0), rel_pose [batch,7] (raw)
+
+With ``visual_encoder == "tokens"`` the APR also outputs ``memory`` [batch,M,256] (its image
+tokens) and refine_step takes it as a fifth input: computed once per image, read by every step.
     samples/*.png          test-split images, ground truth in ``manifest.samples``
 
 Poses are 7-vectors ``[t (3), q (4)]``: t the camera centre in the world frame (metres), q the
@@ -38,6 +41,7 @@ LATENT_DIM = 256
 GRAPH_NAMES = {
     "shared": ("apr", "refine_step"),
     "paper": ("apr", "image_encoder", "refine_step"),
+    "tokens": ("apr", "refine_step"),
 }
 """Graphs a bundle must list, per visual-encoder mode (and no others)."""
 
@@ -46,8 +50,20 @@ GRAPH_IO = {
     "image_encoder": (("image",), ("latent_x_all", "latent_q_all")),
     "refine_step": (("latent_x", "latent_q", "pose", "scene"), ("refined_pose", "rel_pose")),
 }
-"""Input and output tensor names of each graph, in order. The refined pose is named
-``refined_pose``, not ``pose``: ONNX forbids a graph output with the name of a graph input."""
+"""Input and output tensor names of each graph, in order ("shared" and "paper" bundles). The refined
+pose is named ``refined_pose``, not ``pose``: ONNX forbids a graph output with the name of a graph input."""
+
+MEMORY = "memory"
+"""The APR's image tokens (batch, M, LATENT_DIM): an APR output and a refine_step input of "tokens" bundles."""
+
+
+def graph_io(visual_encoder: str) -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
+    """GRAPH_IO of a bundle's visual-encoder mode: "tokens" adds MEMORY to the APR's outputs and
+    to refine_step's inputs."""
+    if visual_encoder != "tokens":
+        return GRAPH_IO
+    (apr_in, apr_out), (refine_in, refine_out) = GRAPH_IO["apr"], GRAPH_IO["refine_step"]
+    return {"apr": (apr_in, apr_out + (MEMORY,)), "refine_step": (refine_in + (MEMORY,), refine_out)}
 
 POSE_CONVENTION = (
     "pose = [t (3), q (4)]: t is the camera centre in the world frame in metres; q is the "
@@ -163,8 +179,9 @@ class BundleManifest(_Strict):
     bundle_id: str = Field(description="'larpose-' + short digest of the graphs' sha256 (bundle_id_for)")
     created_utc: str = Field(description="ISO 8601 UTC time the bundle was written")
     scenes: list[str] = Field(min_length=1, description="scene names; the index is the scene id")
-    visual_encoder: Literal["shared", "paper"] = Field(
-        description="'shared': the refiner uses the APR's latents; 'paper': a separate image_encoder graph"
+    visual_encoder: Literal["shared", "paper", "tokens"] = Field(
+        description="'shared': the refiner uses the APR's latents; 'paper': a separate image_encoder graph; "
+        "'tokens': the APR's latents and its image tokens (memory)"
     )
     preprocess: Preprocess
     graphs: dict[str, GraphSpec] = Field(description="ONNX graphs by role: apr, refine_step[, image_encoder]")
@@ -191,7 +208,7 @@ class BundleManifest(_Strict):
                 f"visual_encoder {self.visual_encoder!r} needs graphs {sorted(expected)}, got {sorted(self.graphs)}"
             )
         for name, graph in self.graphs.items():
-            want_in, want_out = GRAPH_IO[name]
+            want_in, want_out = graph_io(self.visual_encoder)[name]
             if tuple(graph.input_names()) != want_in or tuple(graph.output_names()) != want_out:
                 raise ValueError(
                     f"graph {name!r} has inputs {graph.input_names()} and outputs {graph.output_names()}; "

@@ -33,7 +33,7 @@ import numpy as np
 import onnxruntime as ort
 from PIL import Image
 
-from larpose.bundle import GRAPH_IO, BundleManifest, GraphSpec, load_manifest
+from larpose.bundle import MEMORY, BundleManifest, GraphSpec, graph_io, load_manifest
 from larpose.errors import BundleError
 from larpose.pose import normalize_pose, orientation_error_deg, position_error_m
 from larpose.preprocess import preprocess_image
@@ -125,9 +125,10 @@ def session_options(threads: int) -> ort.SessionOptions:
     return options
 
 
-def _check_signature(path: Path, name: str, spec: GraphSpec, session: ort.InferenceSession) -> None:
+def _check_signature(path: Path, name: str, spec: GraphSpec, session: ort.InferenceSession,
+                     io: dict[str, tuple[tuple[str, ...], tuple[str, ...]]]) -> None:
     """The session's inputs and outputs must be the contract's and match the manifest's specs."""
-    want_in, want_out = GRAPH_IO[name]
+    want_in, want_out = io[name]
     have_in = tuple(i.name for i in session.get_inputs())
     have_out = tuple(o.name for o in session.get_outputs())
     if set(have_in) != set(want_in) or set(have_out) != set(want_out):
@@ -160,6 +161,7 @@ class Localizer:
                  convergence: ConvergenceRule = ConvergenceRule()):
         self.bundle_dir = Path(bundle_dir)
         self.manifest = manifest
+        self._io = graph_io(manifest.visual_encoder)
         self.threads = threads
         self.convergence = convergence
         self.bundle_bytes = sum((self.bundle_dir / f).stat().st_size for f in manifest.files())
@@ -172,7 +174,7 @@ class Localizer:
                                                providers=["CPUExecutionProvider"])
             except Exception as exc:  # onnxruntime raises several private exception types
                 raise BundleError(path, f"onnxruntime cannot load the graph: {exc}") from None
-            _check_signature(path, name, spec, session)
+            _check_signature(path, name, spec, session, self._io)
             self._sessions[name] = session
         crop = manifest.preprocess.crop_size
         image_shape = [d.shape for d in manifest.graphs["apr"].inputs if d.name == "image"][0]
@@ -237,8 +239,8 @@ class Localizer:
         after_pre = time.perf_counter()
         timings.preprocess_ms = (after_pre - start) * 1e3
 
-        scene_logp, pose_all, latent_x_all, latent_q_all = self._sessions["apr"].run(
-            list(GRAPH_IO["apr"][1]), {"image": x_b3hw}
+        scene_logp, pose_all, latent_x_all, latent_q_all, *memory = self._sessions["apr"].run(
+            list(self._io["apr"][1]), {"image": x_b3hw}
         )
         after_apr = time.perf_counter()
         timings.apr_ms = (after_apr - after_pre) * 1e3
@@ -253,19 +255,19 @@ class Localizer:
         if iterations > 0:
             if self.manifest.visual_encoder == "paper":
                 latent_x_all, latent_q_all = self._sessions["image_encoder"].run(
-                    list(GRAPH_IO["image_encoder"][1]), {"image": x_b3hw}
+                    list(self._io["image_encoder"][1]), {"image": x_b3hw}
                 )
                 timings.image_encode_ms = (time.perf_counter() - after_apr) * 1e3
             feeds = {
                 "latent_x": np.ascontiguousarray(latent_x_all[rows, scene_ids]),
                 "latent_q": np.ascontiguousarray(latent_q_all[rows, scene_ids]),
                 "scene": scene_ids,
-            }
+            } | ({MEMORY: memory[0]} if memory else {})
             refine = self._sessions["refine_step"]
             for _ in range(iterations):
                 step_start = time.perf_counter()
                 input_b7 = pose_b7
-                pose_b7, rel_pose_b7 = refine.run(list(GRAPH_IO["refine_step"][1]), {**feeds, "pose": input_b7})
+                pose_b7, rel_pose_b7 = refine.run(list(self._io["refine_step"][1]), {**feeds, "pose": input_b7})
                 timings.refine_ms.append((time.perf_counter() - step_start) * 1e3)
                 if trace:
                     for i in rows:

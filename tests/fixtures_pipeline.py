@@ -10,6 +10,8 @@ once per session whichever test package asks first:
 - ``pipeline_bundle``: ``larpose export`` of that run (apr.onnx, refine_step.onnx, 3 samples).
 - ``pipeline_paper_run`` / ``pipeline_paper_bundle``: the same apr.pt and pae.pt with an RPR trained in
   "paper" mode (its own fine-tuned MS-Transformer), exported with image_encoder.onnx.
+- ``pipeline_tokens_run`` / ``pipeline_tokens_bundle``: likewise with a "tokens" RPR (it attends to
+  the APR's image tokens; the APR graph also outputs them).
 
 Tests must treat these folders as read-only (copy them to tmp_path to change anything). The
 fixtures need the train extra; without torch, tests that use them are skipped.
@@ -49,8 +51,10 @@ def pipeline_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     config = SynthConfig(
         scenes=tuple(SCENES)[:TINY_SCENES],
         train_sequences=1,
+        val_sequences=0,
         test_sequences=1,
         frames_per_sequence=TINY_FRAMES,
+        train_stride=1,
         width=TINY_RESOLUTION[0],
         height=TINY_RESOLUTION[1],
         workers=1,
@@ -84,6 +88,28 @@ def pipeline_paper_run(pipeline_run: Path, pipeline_dataset: Path, tmp_path_fact
         shutil.copyfile(pipeline_run / name, run_dir / name)
     train_rpr.main(_smoke_profile("paper"), pipeline_dataset, run_dir)
     return run_dir
+
+
+@pytest.fixture(scope="session")
+def pipeline_tokens_run(pipeline_run: Path, pipeline_dataset: Path,
+                        tmp_path_factory: pytest.TempPathFactory) -> Path:
+    pytest.importorskip("torch")
+    from training import train_rpr
+
+    run_dir = tmp_path_factory.mktemp("pipeline") / "run-tokens"
+    run_dir.mkdir()
+    for name in ("apr.pt", "pae.pt"):
+        shutil.copyfile(pipeline_run / name, run_dir / name)
+    train_rpr.main(_smoke_profile("tokens"), pipeline_dataset, run_dir)
+    return run_dir
+
+
+@pytest.fixture(scope="session")
+def pipeline_tokens_bundle(pipeline_tokens_run: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    pytest.importorskip("torch")
+    from export.export_bundle import main
+
+    return main(pipeline_tokens_run, tmp_path_factory.mktemp("pipeline") / "bundle-tokens")
 
 
 @pytest.fixture(scope="session")

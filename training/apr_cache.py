@@ -55,9 +55,11 @@ def compute_apr_latents(apr: MSTransformer, images: FrameImages, split: Split, b
 
 
 def cache_key(apr_path: Path, split: Split, image: ImageConfig) -> str:
-    """sha256 of the APR checkpoint, the frames and the input size (what the latents depend on)."""
+    """sha256 of the APR checkpoint, the frames (paths and poses: a held-out render reuses the test
+    walks' paths) and the input size (what the latents depend on)."""
     digest = hashlib.sha256(file_sha256(apr_path).encode())
     digest.update("\n".join(split.labels.img_path.tolist()).encode())
+    digest.update(split.poses.tobytes())
     digest.update(repr((image.resize, image.crop, image.mean, image.std)).encode())
     return digest.hexdigest()
 

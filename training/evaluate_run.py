@@ -40,6 +40,7 @@ from larpose.metrics import pose_errors
 from models.ms_transformer import MSTransformer
 from models.pae_rpr import PAERPR
 from training.checkpoint import check_same_dataset, dataset_hash, dataset_info, load_checkpoint, versions
+from larpose.data.index import load_split
 from training.datasets import FrameImages, Split, load_dataset
 from training.apr_cache import cached_apr_latents
 from training.evaluate import NEAREST_ROW, NON_POSE_KEYS, headline, localize_frames, score, uses_cached_apr
@@ -160,8 +161,10 @@ def write_frames_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[
 
 
 def main(run_dir: str | Path, data_dir: str | Path, *, iterations: int = 3, split: SplitName = "test",
-         out: str | Path | None = None, threads: int | None = None, batch_size: int | None = None) -> Path:
-    """Evaluate RUN_DIR on `split` of DIR; returns the summary JSON's path."""
+         out: str | Path | None = None, threads: int | None = None, batch_size: int | None = None,
+         frames_from: str | Path | None = None) -> Path:
+    """Evaluate RUN_DIR on `split` of DIR (or of `frames_from`, a folder of the same scenes, e.g.
+    held-out test walks; DIR stays the training data); returns the summary JSON's path."""
     if iterations < 0:
         raise ValueError(f"iterations must be >= 0, got {iterations}")
     if split not in ("train", "val", "test"):
@@ -172,24 +175,31 @@ def main(run_dir: str | Path, data_dir: str | Path, *, iterations: int = 3, spli
     scene_list = SceneList.for_dataset(data_dir)
     run = load_run(run_dir, data_dir, scene_list, with_rpr=iterations > 0)
     splits = dict(zip(("train", "val", "test"), load_dataset(data_dir, run.subset, run.seed, with_val=True)[1:]))
+    frames_dir = Path(frames_from) if frames_from is not None else data_dir
+    if frames_from is not None:
+        if SceneList.for_dataset(frames_dir).names != scene_list.names:
+            raise DatasetFormatError(frames_dir / "scenes.json", f"lists other scenes than {data_dir}")
+        splits[split] = Split.of(load_split(frames_dir, split), scene_list)
     train, frames = splits["train"], splits[split]
     if len(frames) == 0:
-        raise DatasetFormatError(data_dir / "labels" / f"{split}.csv", "holds no frames")
+        raise DatasetFormatError(frames_dir / "labels" / f"{split}.csv", "holds no frames")
     apr_outputs = cached_apr_latents(run_dir, split, frames, run.image,
                                      with_memory=run.rpr is not None and run.rpr.config.uses_memory)
     with torch_threads(threads) if threads is not None else contextlib.nullcontext():
-        estimates = localize_frames(run.apr, run.rpr, FrameImages(data_dir, frames.labels, run.image),
+        estimates = localize_frames(run.apr, run.rpr, FrameImages(frames_dir, frames.labels, run.image),
                                     np.arange(len(frames)), iterations, batch_size or run.batch_size,
                                     desc=f"eval {split}", nearest_db=train, apr_outputs=apr_outputs)
-        estimates.update(baseline_poses(run_dir, data_dir, split, frames, train, estimates["scene"]))
+        estimates.update(baseline_poses(run_dir, data_dir, split, frames, train, estimates["scene"],
+                                        frames_dir=frames_dir))
     metrics = score(estimates, frames, scene_list)
     lines = headline(metrics)
     header, rows = frames_table(estimates, frames, scene_list, database=train)
     csv_path = write_frames_csv(out_dir / frames_csv_name(split), header, rows)
-    print(format_headline(lines, f"{split} split of {data_dir}: mean over scenes of per-scene medians"))
+    print(format_headline(lines, f"{split} split of {frames_dir}: mean over scenes of per-scene medians"))
     summary = {
         "run_dir": str(run_dir.resolve()),
         "split": split,
+        "frames_dir": str(frames_dir),
         "frames": len(frames),
         "iterations": iterations,
         "methods": metrics,

@@ -32,6 +32,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--iterations", type=integer_at_least(0), default=3,
                           help="refinement iterations (0: APR alone)")
     evaluate.add_argument("--split", choices=("test", "val", "train"), default="test", help="frames to localize")
+    evaluate.add_argument("--frames-from", type=Path, default=None, metavar="DIR",
+                          help="take the split's frames from DIR instead (e.g. a held-out --splits test --seed N "
+                               "render of the same scenes); --data still names the training data")
     evaluate.add_argument("--out", type=Path, default=None, help="output folder (default RUN_DIR/eval)")
     evaluate.add_argument("--threads", type=integer_at_least(1), default=None,
                           help="torch CPU threads (default: torch's)")
@@ -73,7 +76,7 @@ def _eval(args: argparse.Namespace) -> int:
     from training.evaluate_run import main
 
     print(main(args.run_dir, args.data, iterations=args.iterations, split=args.split, out=args.out,
-               threads=args.threads, batch_size=args.batch_size))
+               threads=args.threads, batch_size=args.batch_size, frames_from=args.frames_from))
     return 0
 
 

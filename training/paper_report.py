@@ -107,6 +107,12 @@ def load_results(out_dir: str | Path) -> Results:
 
 # Numbers ---------------------------------------------------------------------------------------
 
+BASELINE_ROWS = (("chance", "baseline: chance (training centroid)"),
+                 ("retrieval_top1", "baseline: retrieval, top-1"),
+                 ("retrieval_topk", "baseline: retrieval, top-5 average"),
+                 ("oracle", "baseline: oracle nearest training view"))
+"""The rows of training.retrieval.BASELINES in the report."""
+
 def refined_method(result: dict) -> str:
     return f"refined_{result['eval']['iterations']}"
 
@@ -475,6 +481,9 @@ def table3_section(results: Results) -> tuple[list[str], list[Finding]]:
     for i in range(1, n + 1):
         ref = PAPER["table3"].get(i)
         rows.append([f"i={i}", "N", ours(mean_of_medians(result, f"refined_{i}")), paper(ref) if ref else "-"])
+    for name, label in BASELINE_ROWS:  # evaluations made before the baselines existed have none
+        if name in methods:
+            rows.append([label, "Y", ours(mean_of_medians(result, name)), "-"])
     lines += table(["reference pose", "database", "pose error (ours)", "paper"], rows)
     lines += ["", "The paper does not say how many iterations its nearest-pose row uses; we compare it with i=1.", ""]
     apr = mean_of_medians(result, APR_METHOD)

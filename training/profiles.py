@@ -104,15 +104,16 @@ class PAEStage:
 @dataclass(frozen=True)
 class PerturbationConfig:
     """Reference poses of perturbed pairs: "fit" = noise fitted to the APR's errors on the training
-    images (times fit_scale: training-set errors understate test errors), "fixed" = `fixed`."""
+    images (times fit_scale: training-set errors understate test errors), "fit_val" = fitted to its
+    errors on the validation split (times fit_scale; the starts it will meet), "fixed" = `fixed`."""
 
-    source: Literal["fit", "fixed"] = "fit"
+    source: Literal["fit", "fit_val", "fixed"] = "fit"
     fit_scale: float = 1.5
     fixed: Perturbation = Perturbation()
 
     def __post_init__(self) -> None:
-        if self.source not in ("fit", "fixed"):
-            raise ValueError(f"perturbation source must be 'fit' or 'fixed', got {self.source!r}")
+        if self.source not in ("fit", "fit_val", "fixed"):
+            raise ValueError(f"perturbation source must be 'fit', 'fit_val' or 'fixed', got {self.source!r}")
 
 
 @dataclass(frozen=True)

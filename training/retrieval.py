@@ -75,8 +75,10 @@ class GlobalDescriptor:
 
 
 def cached_descriptors(run_dir: Path, split_name: str, data_dir: Path, split: Split, describe: GlobalDescriptor) -> np.ndarray:
-    """describe() over the split's frames, cached in RUN_DIR/cache/retrieval_<split>.pt."""
+    """describe() over the split's frames, cached in RUN_DIR/cache/retrieval_<split>.pt (keyed by the
+    frames' paths and poses: a held-out render reuses the paths of the test walks, not their poses)."""
     digest = hashlib.sha256("\n".join(split.labels.img_path.tolist()).encode())
+    digest.update(split.poses.tobytes())
     digest.update(repr(asdict(describe.config)).encode())
     key = digest.hexdigest()
     path = run_dir / "cache" / f"retrieval_{split_name}.pt"
@@ -127,10 +129,12 @@ def oracle_poses(frames: Split, train: Split) -> np.ndarray:
 
 
 def baseline_poses(run_dir: Path, data_dir: Path, split_name: str, frames: Split, train: Split,
-                   scene_est: np.ndarray, config: RetrievalConfig = RetrievalConfig()) -> dict[str, np.ndarray]:
-    """Every baseline of BASELINES over `frames`, with `train` as the database."""
+                   scene_est: np.ndarray, config: RetrievalConfig = RetrievalConfig(),
+                   frames_dir: Path | None = None) -> dict[str, np.ndarray]:
+    """Every baseline of BASELINES over `frames` (images under `frames_dir`, default `data_dir`),
+    with `train` (images under `data_dir`) as the database."""
     describe = GlobalDescriptor(config)
-    query = cached_descriptors(run_dir, split_name, data_dir, frames, describe)
+    query = cached_descriptors(run_dir, split_name, frames_dir or data_dir, frames, describe)
     database = cached_descriptors(run_dir, "train", data_dir, train, describe)
     out = {"chance": chance_poses(scene_est, train)}
     out.update(retrieval_poses(query, database, train, config.top_k))

@@ -52,17 +52,18 @@ log = logging.getLogger(__name__)
 NAME = "rpr"
 
 
-def perturbation_for(config: PerturbationConfig, latents: dict[str, np.ndarray], train: Split) -> Perturbation:
-    """The noise of perturbed pairs: fitted to the APR's errors on the training images whose scene it
+def perturbation_for(config: PerturbationConfig, latents: dict[str, np.ndarray], frames: Split) -> Perturbation:
+    """The noise of perturbed pairs: fitted to the APR's errors on `frames` (the training images, or
+    the validation split for "fit_val", with `latents` the APR's outputs over them) whose scene it
     recognises (times fit_scale; a wrong scene's estimate is in another scene's frame, and the PAE
     encodes the recognised scene at inference) or fixed."""
     if config.source == "fixed":
         return config.fixed
-    known = latents["scene_pred"] == train.scene_ids
+    known = latents["scene_pred"] == frames.scene_ids
     if not known.any():
-        known = np.ones(len(train), dtype=bool)
+        known = np.ones(len(frames), dtype=bool)
     est = latents["pose_pred"][known]
-    fitted = fit_perturbation(est[:, :3], est[:, 3:], train.labels.t[known], train.labels.q[known],
+    fitted = fit_perturbation(est[:, :3], est[:, 3:], frames.labels.t[known], frames.labels.q[known],
                               scale_range=config.fixed.scale_range)
     return Perturbation(
         position_std_m=tuple(config.fit_scale * v for v in fitted.position_std_m),
@@ -111,7 +112,14 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
             raise ValueError(f"no CamNet pair passed the overlap rule ({pairs_file}); use pairs 'perturbed' or 'both'")
     perturbation = None
     if stage.pairs in ("perturbed", "both"):
-        perturbation = perturbation_for(stage.perturbation, {k: v.numpy() for k, v in latents.items()}, train)
+        if stage.perturbation.source == "fit_val":
+            val = load_dataset(data_dir, subset, profile.seed, with_val=True)[2]
+            if len(val) == 0:
+                raise ValueError(f"perturbation source 'fit_val' needs a validation split; {data_dir} has none")
+            perturbation = perturbation_for(stage.perturbation, apr_latents(run_dir, "val", apr, data_dir, val, profile),
+                                            val)
+        else:
+            perturbation = perturbation_for(stage.perturbation, {k: v.numpy() for k, v in latents.items()}, train)
         log.info("rpr: perturbed pairs with %s", perturbation)
 
     torch.manual_seed(profile.seed)

@@ -169,3 +169,15 @@ def test_write_bundle_failure_keeps_existing(bundle: Path):
 def test_written_bundle_is_world_readable(bundle: Path):
     assert (bundle / MANIFEST_NAME).stat().st_mode & 0o777 == 0o644
     assert bundle.stat().st_mode & 0o777 == 0o755
+
+
+def test_tokens_bundles_pass_the_image_tokens_from_the_apr_to_the_refine_step(tmp_path: Path):
+    from larpose.bundle import MEMORY, graph_io
+
+    io = graph_io("tokens")
+    assert io["apr"] == (GRAPH_IO["apr"][0], GRAPH_IO["apr"][1] + (MEMORY,))
+    assert io["refine_step"] == (GRAPH_IO["refine_step"][0] + (MEMORY,), GRAPH_IO["refine_step"][1])
+    assert graph_io("shared") is GRAPH_IO
+    plain = _build(tmp_path)
+    with pytest.raises(ValueError, match="the contract names inputs"):  # a shared bundle's graphs lack memory
+        BundleManifest(**dict(plain.model_dump(), visual_encoder="tokens"))

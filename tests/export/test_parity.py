@@ -19,8 +19,8 @@ pytest.importorskip("onnxruntime")
 
 import onnxruntime as ort  # noqa: E402
 
-from export.graphs import GRAPHS, build_graphs  # noqa: E402
-from larpose.bundle import load_manifest  # noqa: E402
+from export.graphs import build_graphs  # noqa: E402
+from larpose.bundle import graph_io, load_manifest  # noqa: E402
 from larpose.data.index import load_split  # noqa: E402
 from larpose.metrics import pose_errors  # noqa: E402
 from models import pose_torch  # noqa: E402
@@ -39,7 +39,8 @@ GRAPH_RTOL, GRAPH_ATOL = 1e-3, 1e-5
 
 HELD_OUT_EVERY = 3  # 11 of the 33 held-out frames, spread over every scene
 
-MODES = {"shared": ("pipeline_run", "pipeline_bundle"), "paper": ("pipeline_paper_run", "pipeline_paper_bundle")}
+MODES = {"shared": ("pipeline_run", "pipeline_bundle"), "paper": ("pipeline_paper_run", "pipeline_paper_bundle"),
+         "tokens": ("pipeline_tokens_run", "pipeline_tokens_bundle")}
 
 
 def held_out_rows(bundle_dir: Path, data_dir: Path, every: int = 1) -> np.ndarray:
@@ -73,12 +74,15 @@ def recompute_reference(apr, rpr, images, iterations: int) -> list:
     pose = pose_torch.join_pose(out.pose[:, :3], pose_torch.normalize_quat(out.pose[:, 3:]))
     poses = [pose]
     for _ in range(iterations):
+        memory = None
         if rpr.visual_encoder is None:
-            again = apr(images, scene)
+            encoded = apr.encode(images)
+            again = apr.decode(encoded, scene)
             latents = again.latent_x, again.latent_q
+            memory = encoded.memory if rpr.config.uses_memory else None
         else:
             latents = rpr.encode_image(images, scene)
-        pose = rpr.refine_step(*latents, pose, scene)
+        pose = rpr.refine_step(*latents, pose, scene, memory)
         poses.append(pose)
     return poses
 
@@ -111,8 +115,8 @@ def _session(bundle_dir: Path, name: str) -> ort.InferenceSession:
     return ort.InferenceSession(str(bundle_dir / file), providers=["CPUExecutionProvider"])
 
 
-def _assert_graph_matches(session: ort.InferenceSession, name: str, module, inputs: tuple) -> None:
-    input_names, output_names = GRAPHS[name]
+def _assert_graph_matches(session: ort.InferenceSession, name: str, module, inputs: tuple, mode: str) -> None:
+    input_names, output_names = graph_io(mode)[name]
     got = session.run(list(output_names), {k: v.numpy() for k, v in zip(input_names, inputs)})
     with torch.no_grad():
         want = module(*inputs)
@@ -125,14 +129,18 @@ def test_every_graph_matches_its_torch_module(exported):
     apr, rpr, bundle_dir, test, rows, images = exported
     graphs = build_graphs(apr, rpr)
     assert set(graphs) == set(load_manifest(bundle_dir).graphs)
-    _assert_graph_matches(_session(bundle_dir, "apr"), "apr", graphs["apr"], (images,))
+    mode = rpr.config.visual_encoder
+    _assert_graph_matches(_session(bundle_dir, "apr"), "apr", graphs["apr"], (images,), mode)
     if "image_encoder" in graphs:
-        _assert_graph_matches(_session(bundle_dir, "image_encoder"), "image_encoder", graphs["image_encoder"], (images,))
+        _assert_graph_matches(_session(bundle_dir, "image_encoder"), "image_encoder", graphs["image_encoder"],
+                              (images,), mode)
     with torch.no_grad():
-        out = apr(images)
+        encoded = apr.encode(images)
+        out = apr.decode(encoded)
         latents = (out.latent_x, out.latent_q) if rpr.visual_encoder is None else rpr.encode_image(images, out.scene)
     # Raw (unnormalised) APR poses, and a batch of one: the graph must handle both.
-    refine_inputs = (*latents, out.pose, out.scene)
-    _assert_graph_matches(_session(bundle_dir, "refine_step"), "refine_step", graphs["refine_step"], refine_inputs)
+    refine_inputs = (*latents, out.pose, out.scene) + ((encoded.memory,) if rpr.config.uses_memory else ())
+    _assert_graph_matches(_session(bundle_dir, "refine_step"), "refine_step", graphs["refine_step"], refine_inputs,
+                          mode)
     _assert_graph_matches(_session(bundle_dir, "refine_step"), "refine_step", graphs["refine_step"],
-                          tuple(t[:1] for t in refine_inputs))
+                          tuple(t[:1] for t in refine_inputs), mode)
