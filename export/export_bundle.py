@@ -7,8 +7,9 @@
    weights inside each .onnx file (one file per graph, no external data).
 3. Check every graph under onnxruntime against torch on the sample images (``CHECK_RTOL``,
    ``CHECK_ATOL``, the parity test's per-graph tolerance); a mismatch fails the export.
-4. Copy a few test-split images per scene into samples/ with their ground truth, and write the
-   manifest (larpose.bundle.BundleManifest) with the run's measured test-split figures.
+4. Copy a few test-split images per scene into samples/ with their ground truth, write the scenes'
+   top-down map from the training split (larpose.scene_map), and write the manifest
+   (larpose.bundle.BundleManifest) with the run's measured test-split figures.
 5. With ``quantize="int8"``, the float32 bundle is built in a temporary folder and
    ``quantize_bundle`` writes its dynamically quantized copy (export.quantize), marked ``quantized``.
 
@@ -49,6 +50,7 @@ from larpose.bundle import (
 from larpose.data.index import load_split
 from larpose.data.labels_csv import LabelTable
 from larpose.errors import BundleError, CheckpointError, DatasetFormatError
+from larpose.scene_map import build_scene_map, write_scene_map
 from export.graphs import GRAPHS, build_graphs
 from export.quantize import QUANTIZE_MODES, quantize_bundle, utc_now
 from export.signature import graph_signature, opset_of
@@ -307,6 +309,7 @@ def main(
             versions=package_versions(),
             metrics=run_metrics(run),
             samples=samples,
+            scene_map=write_scene_map(tmp, build_scene_map(load_split(data_dir, "train"), run.scenes)),
         )
 
     if quantize is None:

@@ -63,7 +63,7 @@ def quantize_bundle(src_dir: str | Path, out_dir: str | Path, mode: QuantizeMode
                     overwrite: bool = False) -> Path:
     """Write the quantized copy of the float32 bundle `src_dir` to `out_dir` (atomically).
 
-    Same signatures, samples and metadata; new checksums, id and time; ``quantized`` set. The
+    Same signatures, samples, scene map and metadata; new checksums, id and time; ``quantized`` set. The
     metrics stay those measured on the float32 models (their ``source`` says so).
     """
     if mode not in QUANTIZE_MODES:
@@ -85,9 +85,9 @@ def quantize_bundle(src_dir: str | Path, out_dir: str | Path, mode: QuantizeMode
             log.info("%s: quantized (%s), %.1f MB -> %.1f MB", name, mode,
                      (src_dir / spec.file).stat().st_size / 1e6, path.stat().st_size / 1e6)
             specs[name] = graph_spec(tmp, spec.file, inputs, outputs)
-        for sample in manifest.samples:
-            (tmp / sample.file).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src_dir / sample.file, tmp / sample.file)
+        for file in [s.file for s in manifest.samples] + ([manifest.scene_map.file] if manifest.scene_map else []):
+            (tmp / file).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src_dir / file, tmp / file)
         return manifest.model_copy(update={
             "bundle_id": bundle_id_for(specs),
             "created_utc": utc_now(),

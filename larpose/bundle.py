@@ -10,6 +10,7 @@ lists and a few sample images::
     refine_step.onnx       latent_x, latent_q [batch,256], pose [batch,7], scene int64 [batch]
                            -> refined_pose [batch,7] (q unit, w >= 0), rel_pose [batch,7] (raw)
     samples/*.png          test-split images, ground truth in ``manifest.samples``
+    scene_map.json         (optional) the scenes' top-down maps, ``larpose.scene_map``
 
 Poses are 7-vectors ``[t (3), q (4)]``: t the camera centre in the world frame (metres), q the
 camera-to-world rotation, w first (see ``larpose.pose``). H = W = ``preprocess.crop_size``.
@@ -178,6 +179,9 @@ class BundleManifest(_Strict):
     metrics: dict[str, Any] | None = Field(default=None, description="measured evaluation figures")
     samples: list[Sample] = Field(default_factory=list, description="sample test images with ground truth")
     quantized: bool = Field(default=False, description="whether the graphs' weights are quantized")
+    scene_map: FileSpec | None = Field(
+        default=None, description="the scenes' top-down maps (larpose.scene_map.SceneMap), if the bundle has them"
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> BundleManifest:
@@ -212,15 +216,15 @@ class BundleManifest(_Strict):
             raise ValueError(f"unknown scene {name!r}; known: {', '.join(self.scenes)}") from None
 
     def checksummed_files(self) -> list[FileSpec]:
-        """Every file with a sha256 in the manifest: graphs, then their external-data files."""
+        """Every file with a sha256 in the manifest: graphs, their external-data files, the scene map."""
         files: list[FileSpec] = []
         for graph in self.graphs.values():
             files.append(FileSpec(file=graph.file, sha256=graph.sha256))
             files.extend(graph.data_files)
-        return files
+        return files + ([self.scene_map] if self.scene_map is not None else [])
 
     def files(self) -> list[str]:
-        """Every bundle-relative file the manifest lists (graphs, data files, samples)."""
+        """Every bundle-relative file the manifest lists (graphs, data files, scene map, samples)."""
         return [f.file for f in self.checksummed_files()] + [s.file for s in self.samples]
 
 

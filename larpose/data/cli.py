@@ -58,6 +58,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     cover.add_argument("--no-plots", action="store_true", help="skip the top-view PNGs")
     cover.set_defaults(handler=_coverage)
 
+    scene_map = sub.add_parser(
+        "map",
+        help="add the scenes' top-down map (from DATASET_DIR/labels/train.csv) to an existing model bundle",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    scene_map.add_argument("dataset_dir", type=Path, help="the indexed dataset the bundle was trained on")
+    scene_map.add_argument("--bundle", type=Path, required=True, help="bundle folder to add scene_map.json to")
+    scene_map.add_argument("--overwrite", action="store_true", help="replace the bundle's scene map")
+    scene_map.set_defaults(handler=_map)
+
 
 def _synth(args: argparse.Namespace) -> int:
     from larpose.synth.render import SynthConfig, main
@@ -93,4 +103,12 @@ def _coverage(args: argparse.Namespace) -> int:
     from larpose.data.coverage import main
 
     main(args.dataset_dir, against=args.against, out_dir=args.out, plots=not args.no_plots)
+    return 0
+
+
+def _map(args: argparse.Namespace) -> int:
+    from larpose.data.index import LABELS_DIR
+    from larpose.scene_map import add_scene_map
+
+    print(add_scene_map(args.bundle, args.dataset_dir / LABELS_DIR / "train.csv", overwrite=args.overwrite))
     return 0

@@ -19,6 +19,7 @@ from larpose.data.index import load_split  # noqa: E402
 from larpose.data.scene_list import SceneList  # noqa: E402
 from larpose.errors import BundleError, CheckpointError, ChecksumMismatch, DatasetFormatError  # noqa: E402
 from larpose.metrics import pose_errors  # noqa: E402
+from larpose.scene_map import build_scene_map, load_scene_map  # noqa: E402
 from service.pipeline import Localizer  # noqa: E402
 from training.checkpoint import dataset_hash, load_checkpoint, save_checkpoint  # noqa: E402
 from training.profiles import get_profile  # noqa: E402
@@ -85,6 +86,11 @@ def test_manifest_describes_the_run(pipeline_bundle, pipeline_run, pipeline_data
         assert test.scene[row] == sample.scene
         np.testing.assert_array_equal(sample.q, test.q[row])
         assert (pipeline_bundle / sample.file).read_bytes() == (pipeline_dataset / test.img_path[row]).read_bytes()
+    train = load_split(pipeline_dataset, "train")
+    scene_map = load_scene_map(pipeline_bundle, manifest.scene_map)
+    assert scene_map == build_scene_map(train, scenes)  # written from the training split
+    for name, plan in scene_map.scenes.items():
+        assert plan.frames == int((train.scene == name).sum())
 
 
 def test_manifest_round_trips_through_json(pipeline_bundle):
@@ -180,6 +186,7 @@ def test_quantized_bundle_loads_and_runs(pipeline_bundle, tmp_path):
         assert {"DynamicQuantizeLinear", "MatMulInteger"} <= ops
         assert (out / spec.file).stat().st_size < 0.6 * (pipeline_bundle / spec.file).stat().st_size
 
+    assert (out / int8.scene_map.file).read_bytes() == (pipeline_bundle / fp32.scene_map.file).read_bytes()
     localizers = [Localizer.from_bundle(b, threads=1) for b in (pipeline_bundle, out)]
     for sample in int8.samples:
         image = load_rgb(out / sample.file)
