@@ -1,8 +1,8 @@
 """The scenes' top-down maps: a bundle's ``scene_map.json``, drawn by the service's page.
 
 Per scene: the plan axes (the two world axes seen from above, drawn right and up), the extent of
-the training cameras on them, and their positions thinned to at most ``max_points`` cells of a
-grid (doubled from 0.1 m until few enough). "Above" is the mean of the cameras' up direction
+the training cameras on them, and their positions thinned to one per cell of a grid (doubled
+from 0.1 m until at most ``max_points`` cells are occupied). "Above" is the mean of the cameras' up direction
 (camera y points down), so z-up worlds (the rendered benchmark) and y-down ones (7Scenes) both
 draw unmirrored. A few kB per bundle; torch-free.
 
@@ -40,7 +40,7 @@ class ScenePlan(BaseModel):
     extent_min: tuple[float, float] = Field(description="smallest training camera position on the plan axes, m")
     extent_max: tuple[float, float] = Field(description="largest training camera position on the plan axes, m")
     grid_m: float = Field(gt=0, description="cell size the points were thinned to, m")
-    points: list[tuple[float, float]] = Field(description="centres of the grid cells holding a training camera, m")
+    points: list[tuple[float, float]] = Field(description="one training camera per occupied grid cell, m (to 1 cm)")
     frames: int = Field(ge=1, description="training frames summarised")
 
 
@@ -69,14 +69,14 @@ def scene_plan(t_n3: np.ndarray, q_n4: np.ndarray, max_points: int = MAX_POINTS)
     axes = plan_axes(q_n4)
     plan = t_n3[:, list(axes)]
     grid = FIRST_GRID_M
-    while len(cells := np.unique(np.round(plan / grid), axis=0)) > max_points:
+    while len(first := np.unique(np.floor(plan / grid), axis=0, return_index=True)[1]) > max_points:
         grid *= 2
     return ScenePlan(
         plan_axes=axes,
         extent_min=tuple(np.floor(plan.min(axis=0) * 100) / 100),
         extent_max=tuple(np.ceil(plan.max(axis=0) * 100) / 100),
         grid_m=grid,
-        points=[(round(x, 3), round(y, 3)) for x, y in (cells * grid).tolist()],
+        points=[(round(x, 2), round(y, 2)) for x, y in plan[np.sort(first)].tolist()],
         frames=len(t_n3),
     )
 

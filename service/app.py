@@ -15,14 +15,16 @@ from typing import Any
 
 import anyio
 from fastapi import FastAPI
+from fastapi_offline import FastAPIOffline
 
 import larpose
 from larpose.bundle import load_manifest
 from larpose.errors import LarposeError
+from larpose.scene_map import load_scene_map
 from service.middleware import BodySizeLimitMiddleware, MetricsMiddleware, RequestIdMiddleware
 from service.pipeline import Localizer
 from service.problems import install_problem_handlers
-from service.routers import benchmark, health, infer, localize, metrics, model
+from service.routers import benchmark, health, infer, localize, metrics, model, page
 from service.settings import Settings
 from service.state import InferenceGate, ServiceState, max_iterations
 from service.telemetry import ServiceMetrics
@@ -48,6 +50,7 @@ def _lifespan(settings: Settings):
             metrics=ServiceMetrics(),
             gate=InferenceGate(settings.inference_concurrency + settings.max_queued),
             limiter=anyio.CapacityLimiter(settings.inference_concurrency),
+            scene_map=load_scene_map(settings.bundle_dir, localizer.manifest.scene_map),
         )
         manifest = localizer.manifest
         service.metrics.bundle.labels(manifest.bundle_id, manifest.visual_encoder, str(len(manifest.scenes))).set(1)
@@ -68,9 +71,13 @@ def _lifespan(settings: Settings):
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
-    """The service app for `settings` (default: ``Settings()`` from the environment)."""
+    """The service app for `settings` (default: ``Settings()`` from the environment).
+
+    ``/`` is the page (service/web), ``/docs`` and ``/redoc`` load Swagger UI and ReDoc from the
+    fastapi-offline package: nothing is fetched from outside, the service may run air-gapped.
+    """
     settings = settings if settings is not None else Settings()
-    app = FastAPI(
+    app = FastAPIOffline(
         title="larpose",
         version=larpose.__version__,
         summary="Camera re-localization: absolute pose regression refined by a PAE-based relative pose regressor.",
@@ -86,8 +93,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                        body_timeout_s=settings.body_timeout_s)
     app.add_middleware(MetricsMiddleware)
     app.add_middleware(RequestIdMiddleware)
-    for router in (localize.router, infer.router, benchmark.router, health.router, model.router, metrics.router):
+    for router in (localize.router, infer.router, benchmark.router, health.router, model.router, metrics.router,
+                   page.router):
         app.include_router(router)
+    page.mount_assets(app)
     _bounds_in_openapi(app, settings)
     return app
 

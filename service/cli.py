@@ -66,7 +66,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _serve(args: argparse.Namespace) -> int:
     for module in ("fastapi", "uvicorn", "onnxruntime", "pydantic_settings", "multipart", "prometheus_client",
-                   "psutil"):
+                   "psutil", "fastapi_offline"):
         if importlib.util.find_spec(module) is None:
             raise MissingExtraError("serve", module)
     import uvicorn

@@ -10,6 +10,7 @@ from typing import TypeVar
 import anyio
 
 from larpose.bundle import BundleManifest
+from larpose.scene_map import SceneMap
 from service.pipeline import Localizer
 from service.problems import ProblemError
 from service.settings import Settings
@@ -60,7 +61,8 @@ class ServiceState:
     """Yielded by the lifespan as ``state["service"]``; routes get it through ``deps.ServiceDep``.
 
     `limiter` bounds the worker threads running inference (``inference_concurrency``); `gate`
-    bounds admitted requests (that plus ``max_queued``); `benchmark_slot` allows one benchmark.
+    bounds admitted requests (that plus ``max_queued``); `benchmark_slot` allows one benchmark;
+    `scene_map` is the bundle's top-down map, if it has one.
     """
 
     settings: Settings
@@ -68,6 +70,7 @@ class ServiceState:
     metrics: ServiceMetrics
     gate: InferenceGate
     limiter: anyio.CapacityLimiter
+    scene_map: SceneMap | None = None
     benchmark_slot: anyio.Semaphore = field(default_factory=lambda: anyio.Semaphore(1))
     ready: bool = False
 

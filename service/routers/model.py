@@ -1,4 +1,5 @@
-"""Model metadata: ``GET /v1/model`` (the bundle manifest) and the OIP v2 server/model routes."""
+"""Model metadata: ``GET /v1/model`` (the bundle manifest), its scene map and sample images, and the
+OIP v2 server/model routes."""
 
 from __future__ import annotations
 
@@ -6,9 +7,11 @@ from pathlib import PurePosixPath, PureWindowsPath
 from typing import Any
 
 from fastapi import APIRouter, Request, Response
+from fastapi.responses import FileResponse
 
 import larpose
 from larpose.bundle import BundleManifest
+from larpose.scene_map import SceneMap
 from service.deps import ServiceDep, has_token
 from service.oip import OUTPUTS
 from service.problems import ProblemError, problem_responses
@@ -47,6 +50,35 @@ async def model_manifest(request: Request, service: ServiceDep) -> ModelOut:
         data["versions"] = {}
         data["samples"] = [{"file": s["file"], "scene": s["scene"]} for s in data["samples"]]
     return ModelOut.model_validate(data)
+
+
+@router.get("/v1/model/map", response_model=SceneMap, responses=problem_responses("not_found"))
+async def scene_map(service: ServiceDep) -> SceneMap:
+    """The bundle's top-down map of each scene: the plan axes (world axes drawn right and up, seen
+    from above), the training cameras' extent and their positions thinned to a grid, metres.
+    404 ``not_found`` for a bundle exported without one."""
+    if service.scene_map is None:
+        raise ProblemError("not_found", "this bundle has no scene map (larpose data map adds one)")
+    return service.scene_map
+
+
+_SAMPLE_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".webp": "image/webp"}
+
+
+@router.get(
+    "/v1/model/samples/{name}", response_class=FileResponse,
+    responses={200: {"content": {kind: {} for kind in sorted(set(_SAMPLE_TYPES.values()))},
+                     "description": "the image"}, **problem_responses("not_found")},
+)
+async def sample_image(name: str, service: ServiceDep) -> FileResponse:
+    """One of the bundle's sample images by file name, e.g. ``aisle-000.png`` (``GET /v1/model``
+    lists them); 404 ``not_found`` for any other name."""
+    localizer = service.localizer
+    for sample in localizer.manifest.samples:
+        file = PurePosixPath(sample.file)
+        if file.name == name:
+            return FileResponse(localizer.bundle_dir / file, media_type=_SAMPLE_TYPES.get(file.suffix.lower()))
+    raise ProblemError("not_found", f"no sample image named {name!r}")
 
 
 @router.get("/v2")

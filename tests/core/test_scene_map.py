@@ -40,10 +40,12 @@ def test_scene_plan_thins_to_a_grid_that_covers_every_camera():
     plan = scene_plan(t, _quats(Z_UP_LOOKING_ALONG_X, len(t)), max_points=120)
     points = np.array(plan.points)
     assert len(points) <= 120 and plan.grid_m > 0.1  # 2000 random positions needed a coarser grid
+    assert len(points) == len(np.unique(np.floor(t[:, :2] / plan.grid_m), axis=0))  # one per occupied cell
     nearest = np.abs(t[:, None, :2] - points[None]).max(axis=-1).min(axis=1)
-    assert nearest.max() <= plan.grid_m / 2 + 1e-9  # each camera lies in a kept cell
-    assert np.all(np.array(plan.extent_min) <= t[:, :2].min(axis=0))
-    assert np.all(np.array(plan.extent_max) >= t[:, :2].max(axis=0))
+    assert nearest.max() <= plan.grid_m + 0.005  # every camera shares a cell with a kept one
+    low, high = np.array(plan.extent_min), np.array(plan.extent_max)
+    assert np.all(low <= t[:, :2].min(axis=0)) and np.all(high >= t[:, :2].max(axis=0))
+    assert np.all((points >= low) & (points <= high))
     assert plan.frames == 2000
 
 

@@ -6,7 +6,7 @@ MS-Transformer APR with one layer per branch and no ImageNet weights, a PAE and 
 them with ``larpose.bundle.write_bundle`` exactly as the bundle contract describes (the "paper"
 bundle reuses the shared one's apr and refine_step graphs and adds an exported image_encoder). Their poses mean
 nothing; the tests check schemas, consistency and errors, never accuracy. The sample images are
-seeded noise with made-up ground truth.
+seeded noise with made-up ground truth; the scene map is of made-up training cameras.
 """
 
 from __future__ import annotations
@@ -43,6 +43,8 @@ from larpose.bundle import (
     load_manifest,
     write_bundle,
 )
+from larpose.data.labels_csv import LabelTable
+from larpose.scene_map import build_scene_map, write_scene_map
 
 SCENES = ["aisle", "checkout"]
 CROP = 64
@@ -145,6 +147,12 @@ def _export_shared_bundle(out_dir: Path) -> Path:
             file = f"samples/{scene}-000.png"
             Image.fromarray(rng.integers(0, 256, size=(80, 96, 3), dtype=np.uint8)).save(tmp / file)
             samples.append(Sample(file=file, scene=scene, t=(float(i), 0.5, 1.5), q=(1.0, 0.0, 0.0, 0.0)))
+        n = 40  # made-up training cameras for the scene map, facing along x with z up
+        train = LabelTable(scene=np.repeat(SCENES, n), split=np.full(n * len(SCENES), "train"),
+                           seq=np.full(n * len(SCENES), "seq-01"),
+                           img_path=np.array([f"train/{k}.png" for k in range(n * len(SCENES))]),
+                           t=rng.uniform(0, 3, (n * len(SCENES), 3)),
+                           q=np.tile([0.5, -0.5, 0.5, -0.5], (n * len(SCENES), 1)))
         return BundleManifest(
             bundle_id=bundle_id_for(graphs),
             created_utc="2026-01-01T00:00:00Z",
@@ -162,6 +170,7 @@ def _export_shared_bundle(out_dir: Path) -> Path:
             dataset={"name": "none", "hash": "untrained"},
             versions={"torch": torch.__version__},
             samples=samples,
+            scene_map=write_scene_map(tmp, build_scene_map(train, SCENES)),
         )
 
     return write_bundle(out_dir, build)
@@ -286,12 +295,14 @@ async def shared_app(tiny_bundle: Path) -> AsyncIterator[RunningApp]:
 
 
 @contextmanager
-def larpose_serve(bundle_dir: Path, *flags: str, ready_timeout_s: float = 90) -> Iterator[str]:
+def larpose_serve(bundle_dir: Path, *flags: str, ready_timeout_s: float = 90,
+                  env: dict[str, str] | None = None) -> Iterator[str]:
     """A real ``larpose serve`` subprocess on a free loopback port, until ready; yields its base URL
-    and stops it with SIGTERM (its log is in the failure message when it exits early)."""
+    and stops it with SIGTERM (its log is in the failure message when it exits early). `env`: the
+    only LARPOSE_* variables it sees."""
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("LARPOSE_")}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("LARPOSE_")} | (env or {})
     server = subprocess.Popen(
         [sys.executable, "-m", "larpose.cli", "serve", "--bundle", str(bundle_dir), "--port", str(port),
          "--warmup-runs", "1", *flags],

@@ -39,7 +39,7 @@ schemathesis.openapi.format("binary", _images("PNG"))
 def test_every_operation_answers_as_documented(tiny_bundle):
     schema = schemathesis.openapi.from_asgi("/openapi.json", create_app(make_settings(tiny_bundle, warmup_runs=0)))
     operations = [result.ok() for result in schema.get_all_operations()]
-    assert len(operations) == 15
+    assert len(operations) == 17
     for operation in operations:
 
         @given(case=operation.as_strategy())

@@ -276,3 +276,44 @@ async def test_model_details_without_machine_paths(details):
     assert [(s["t"], s["q"]) for s in shown["samples"]] == [(list(s.t), list(s.q)) for s in stored.samples]
     if details == "token":
         assert public["versions"] == {} and all(s["t"] is None for s in public["samples"])
+
+
+async def test_scene_map_and_sample_images(shared_app, tiny_bundle):
+    from larpose.scene_map import SceneMap, load_scene_map
+
+    c = shared_app.client
+    manifest = shared_app.service.localizer.manifest
+    assert (await c.get("/v1/model")).json()["scene_map"]["file"] == "scene_map.json"
+    r = await c.get("/v1/model/map")
+    assert SceneMap.model_validate(r.json()) == load_scene_map(tiny_bundle, manifest.scene_map)
+    assert set(r.json()["scenes"]) == set(manifest.scenes) and len(r.content) < 5000
+    for sample in manifest.samples:
+        r = await c.get(f"/v1/model/samples/{sample.file.split('/')[-1]}")
+        assert (r.status_code, r.headers["content-type"]) == (200, "image/png")
+        assert r.content == (tiny_bundle / sample.file).read_bytes()
+    for name in ("nope.png", "..%2Fmanifest.json", "manifest.json"):
+        r = await c.get(f"/v1/model/samples/{name}")
+        assert (r.status_code, r.json()["code"]) == (404, "not_found")
+
+
+async def test_a_bundle_without_a_scene_map_answers_404():
+    async with running_app(make_settings(DEFAULT_BUNDLE_DIR, max_body_bytes=10 * 1024 * 1024)) as app:
+        assert (await app.client.get("/v1/model")).json()["scene_map"] is None
+        r = await app.client.get("/v1/model/map")
+        assert (r.status_code, r.json()["code"]) == (404, "not_found")
+        assert "larpose data map" in r.json()["detail"]
+
+
+async def test_page_and_offline_docs_are_served_from_the_package(shared_app):
+    c = shared_app.client
+    page = await c.get("/")
+    assert page.headers["content-type"].startswith("text/html")
+    assert "default-src 'none'" in page.headers["content-security-policy"]
+    for asset in ("/web/app.js", "/web/app.css"):
+        assert f'"{asset}"' in page.text and (await c.get(asset)).status_code == 200
+    for path, assets in (("/docs", ("swagger-ui-bundle.js", "swagger-ui.css")), ("/redoc", ("redoc.standalone.js",))):
+        html = (await c.get(path)).text
+        assert "https://" not in html and "http://" not in html  # no CDN
+        for asset in assets:
+            assert f"/static-offline-docs/{asset}" in html
+            assert (await c.get(f"/static-offline-docs/{asset}")).status_code == 200
