@@ -204,7 +204,9 @@ CPU = Profile(
     # 7000 frames (198k pairs) ~ 1.6 min; its test pass (APR + refinement) ~ 2-4 min.
     rpr=RPRStage(
         optim=OptimConfig(batch_size=64, epochs=6, lr=1e-4, lr_step_epochs=4, max_steps_per_epoch=400),
-        model=PAERPRConfig(num_layers=2, visual_encoder="shared"),
+        # "tokens" (the RPR also attends to the APR's image tokens) refined better than "shared" on the validation
+        # split at every iteration count: 0.552 m / 9.28 deg against 0.562 m / 10.02 deg after 3 (APR 0.567 / 10.98).
+        model=PAERPRConfig(num_layers=2, visual_encoder="tokens"),
         # Perturbed pairs alone refine best at this scale (reports/paper-reproduction.md, "Training pairs"); four
         # per training image make 28k pairs an epoch, so the 400-step cap applies as with CamNet pairs.
         pairs="perturbed",

@@ -23,7 +23,7 @@ from urllib.parse import urlsplit
 import httpx
 import pytest
 
-from larpose.scene_map import add_scene_map
+from larpose.bundle import load_manifest, write_manifest
 from service.problems import CODES
 from service.settings import DEFAULT_BUNDLE_DIR
 from tests.service.conftest import larpose_serve
@@ -72,29 +72,23 @@ class Tab:
         self.page.route("**/*", route)
 
 
-def _default_bundle_train_csv(path: Path) -> Path:
-    """labels/train.csv of the benchmark the default bundle was trained on: 4 walks of 250 frames
-    per scene, seed 0 (the renderer's default before 32 walks), planned without rendering."""
-    from larpose.synth.render import SynthConfig, _labels, plan_sequences
-
-    config = SynthConfig(train_sequences=4, val_sequences=0, test_sequences=2, train_stride=1, splits="train")
-    return _labels(plan_sequences(config), "train").write(path)
-
-
 @pytest.fixture(scope="module")
-def mapped_server(tmp_path_factory) -> Iterator[str]:
-    """The default bundle with its scene map, ground truth shown."""
-    bundle = tmp_path_factory.mktemp("page") / "bundle"
-    shutil.copytree(DEFAULT_BUNDLE_DIR, bundle)
-    add_scene_map(bundle, _default_bundle_train_csv(bundle.parent / "train.csv"))
-    with larpose_serve(bundle, env={"LARPOSE_MODEL_DETAILS": "true"}) as base:
+def mapped_server() -> Iterator[str]:
+    """The committed default bundle (it carries its scene map), ground truth shown."""
+    assert load_manifest(DEFAULT_BUNDLE_DIR).scene_map is not None
+    with larpose_serve(DEFAULT_BUNDLE_DIR, env={"LARPOSE_MODEL_DETAILS": "true"}) as base:
         yield base
 
 
 @pytest.fixture(scope="module")
-def plain_server() -> Iterator[str]:
-    """The committed default bundle as it is: no scene map, no ground truth shown."""
-    with larpose_serve(DEFAULT_BUNDLE_DIR) as base:
+def plain_server(tmp_path_factory) -> Iterator[str]:
+    """The default bundle without its scene map, no ground truth shown (a bundle exported before maps)."""
+    bundle = tmp_path_factory.mktemp("page") / "bundle"
+    shutil.copytree(DEFAULT_BUNDLE_DIR, bundle)
+    manifest = load_manifest(bundle)
+    (bundle / manifest.scene_map.file).unlink()
+    write_manifest(bundle, manifest.model_copy(update={"scene_map": None}))
+    with larpose_serve(bundle) as base:
         yield base
 
 
