@@ -227,6 +227,20 @@ def tiny_paper_bundle(tiny_bundle: Path, tmp_path_factory: pytest.TempPathFactor
     return _export_paper_bundle(tiny_bundle, tmp_path_factory.mktemp("bundles") / "paper")
 
 
+def copy_bundle(bundle_dir: Path, out_dir: Path, *, scene_map: bool = True, **manifest_updates: Any) -> Path:
+    """A copy of a bundle, optionally without its scene map or with manifest fields replaced."""
+    from larpose.bundle import load_manifest, write_manifest
+
+    shutil.copytree(bundle_dir, out_dir)
+    manifest = load_manifest(out_dir)
+    if not scene_map and manifest.scene_map is not None:
+        (out_dir / manifest.scene_map.file).unlink()
+        manifest_updates["scene_map"] = None
+    if manifest_updates:
+        write_manifest(out_dir, manifest.model_copy(update=manifest_updates))
+    return out_dir
+
+
 def encode_image(array_hw3: np.ndarray, fmt: str = "PNG", **save_args) -> bytes:
     buffer = io.BytesIO()
     Image.fromarray(array_hw3).save(buffer, format=fmt, **save_args)

@@ -31,7 +31,7 @@ def test_default_bundle_has_a_sample_per_scene_and_its_figures():
 
 
 def test_default_bundle_localizes_its_samples_consistently_with_its_manifest():
-    manifest_iterations = 3
+    manifest_iterations = load_manifest(DEFAULT_BUNDLE_DIR).default_iterations
     manifest, results = _localize_samples(manifest_iterations)
     t_gt = np.array([s.t for s, _ in results])
     q_gt = np.array([s.q for s, _ in results])

@@ -14,7 +14,6 @@ otherwise it goes to the test's temporary folder.
 from __future__ import annotations
 
 import os
-import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,10 +22,10 @@ from urllib.parse import urlsplit
 import httpx
 import pytest
 
-from larpose.bundle import load_manifest, write_manifest
+from larpose.bundle import load_manifest
 from service.problems import CODES
 from service.settings import DEFAULT_BUNDLE_DIR
-from tests.service.conftest import larpose_serve
+from tests.service.conftest import copy_bundle, larpose_serve
 
 CHROMIUM = Path("/usr/bin/chromium")
 BROWSER_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -83,11 +82,7 @@ def mapped_server() -> Iterator[str]:
 @pytest.fixture(scope="module")
 def plain_server(tmp_path_factory) -> Iterator[str]:
     """The default bundle without its scene map, no ground truth shown (a bundle exported before maps)."""
-    bundle = tmp_path_factory.mktemp("page") / "bundle"
-    shutil.copytree(DEFAULT_BUNDLE_DIR, bundle)
-    manifest = load_manifest(bundle)
-    (bundle / manifest.scene_map.file).unlink()
-    write_manifest(bundle, manifest.model_copy(update={"scene_map": None}))
+    bundle = copy_bundle(DEFAULT_BUNDLE_DIR, tmp_path_factory.mktemp("page") / "bundle", scene_map=False)
     with larpose_serve(bundle) as base:
         yield base
 

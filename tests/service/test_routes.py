@@ -8,7 +8,7 @@ import pytest
 
 from larpose.bundle import BundleManifest
 from service.settings import DEFAULT_BUNDLE_DIR
-from tests.service.conftest import make_settings, metric_samples, running_app
+from tests.service.conftest import copy_bundle, make_settings, metric_samples, running_app
 
 pytestmark = pytest.mark.anyio
 
@@ -262,12 +262,15 @@ def _strings(value):
 
 
 @pytest.mark.parametrize("details", ["setting", "token"])
-async def test_model_details_without_machine_paths(details):
-    # The committed bundle's metrics name the build machine's dataset folder.
-    stored = BundleManifest.model_validate_json((DEFAULT_BUNDLE_DIR / "manifest.json").read_text())
+async def test_model_details_without_machine_paths(details, tmp_path):
+    # A bundle whose metrics name the build machine's dataset folder.
+    default = BundleManifest.model_validate_json((DEFAULT_BUNDLE_DIR / "manifest.json").read_text())
+    bundle = copy_bundle(DEFAULT_BUNDLE_DIR, tmp_path / "bundle",
+                         metrics=dict(default.metrics, dataset="/home/builder/data/synth"))
+    stored = BundleManifest.model_validate_json((bundle / "manifest.json").read_text())
     assert any(s.startswith("/") for s in _strings(stored.model_dump(mode="json")))
     extra = {"model_details": True} if details == "setting" else {"benchmark_token": "s3cret"}
-    async with running_app(make_settings(DEFAULT_BUNDLE_DIR, warmup_runs=0, **extra)) as app:
+    async with running_app(make_settings(bundle, warmup_runs=0, **extra)) as app:
         public = (await app.client.get("/v1/model")).json()
         shown = (await app.client.get("/v1/model", headers={"authorization": "Bearer s3cret"})).json()
     for manifest in (public, shown):
@@ -296,8 +299,9 @@ async def test_scene_map_and_sample_images(shared_app, tiny_bundle):
         assert (r.status_code, r.json()["code"]) == (404, "not_found")
 
 
-async def test_a_bundle_without_a_scene_map_answers_404():
-    async with running_app(make_settings(DEFAULT_BUNDLE_DIR, max_body_bytes=10 * 1024 * 1024)) as app:
+async def test_a_bundle_without_a_scene_map_answers_404(tmp_path):
+    bundle = copy_bundle(DEFAULT_BUNDLE_DIR, tmp_path / "bundle", scene_map=False)
+    async with running_app(make_settings(bundle, max_body_bytes=10 * 1024 * 1024)) as app:
         assert (await app.client.get("/v1/model")).json()["scene_map"] is None
         r = await app.client.get("/v1/model/map")
         assert (r.status_code, r.json()["code"]) == (404, "not_found")
