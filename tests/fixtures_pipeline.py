@@ -77,31 +77,29 @@ def pipeline_run(pipeline_dataset: Path, tmp_path_factory: pytest.TempPathFactor
     return run_dir
 
 
-@pytest.fixture(scope="session")
-def pipeline_paper_run(pipeline_run: Path, pipeline_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def _rpr_variant_run(visual_encoder: str, pipeline_run: Path, pipeline_dataset: Path,
+                     tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """pipeline_run's apr.pt and pae.pt with an RPR trained in another visual-encoder mode."""
     pytest.importorskip("torch")
     from training import train_rpr
 
-    run_dir = tmp_path_factory.mktemp("pipeline") / "run-paper"
+    run_dir = tmp_path_factory.mktemp("pipeline") / f"run-{visual_encoder}"
     run_dir.mkdir()
     for name in ("apr.pt", "pae.pt"):
         shutil.copyfile(pipeline_run / name, run_dir / name)
-    train_rpr.main(_smoke_profile("paper"), pipeline_dataset, run_dir)
+    train_rpr.main(_smoke_profile(visual_encoder), pipeline_dataset, run_dir)
     return run_dir
+
+
+@pytest.fixture(scope="session")
+def pipeline_paper_run(pipeline_run: Path, pipeline_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _rpr_variant_run("paper", pipeline_run, pipeline_dataset, tmp_path_factory)
 
 
 @pytest.fixture(scope="session")
 def pipeline_tokens_run(pipeline_run: Path, pipeline_dataset: Path,
                         tmp_path_factory: pytest.TempPathFactory) -> Path:
-    pytest.importorskip("torch")
-    from training import train_rpr
-
-    run_dir = tmp_path_factory.mktemp("pipeline") / "run-tokens"
-    run_dir.mkdir()
-    for name in ("apr.pt", "pae.pt"):
-        shutil.copyfile(pipeline_run / name, run_dir / name)
-    train_rpr.main(_smoke_profile("tokens"), pipeline_dataset, run_dir)
-    return run_dir
+    return _rpr_variant_run("tokens", pipeline_run, pipeline_dataset, tmp_path_factory)
 
 
 @pytest.fixture(scope="session")
