@@ -192,3 +192,48 @@ def test_cli_refuses_to_keep_a_stage_trained_with_other_settings(smoke_run, tiny
     assert cli_main(args + ["--seed", "4"]) == 1
     assert cli_main(["train", "apr", "--data", str(tiny_dataset), "--profile", "cpu", "--out", str(smoke_run)]) == 1
     assert cli_main(args) == 0
+
+
+def _with_val_split(tiny_dataset, root):
+    """A copy of the tiny dataset whose test walk is also rendered as a validation walk (seq-04)."""
+    from larpose.data.index import main as index
+    from larpose.data.sevenscenes import write_split_file
+
+    shutil.copytree(tiny_dataset, root)
+    for scene in ("aisle", "shelf"):
+        shutil.copytree(root / scene / "seq-03", root / scene / "seq-04")
+        write_split_file(root / scene / "ValSplit.txt", [4])
+    index(root, overwrite=True)
+    return root
+
+
+def test_rpr_perturbations_fitted_to_the_validation_errors(tiny_dataset, tmp_path):
+    from dataclasses import asdict
+
+    from training import train_rpr
+    from training.profiles import PerturbationConfig
+    from training.train_rpr import perturbation_for
+
+    data, run = _with_val_split(tiny_dataset, tmp_path / "data"), tmp_path / "run"
+    for stage in (train_apr, train_pae):
+        stage.main(SMOKE, data, run)
+    perturbation = PerturbationConfig(source="fit_val", fit_scale=1.0)
+    profile = _variant(rpr={"pairs": "perturbed", "perturbation": perturbation, "eval_iterations": 1})
+    ckpt = load_checkpoint(train_rpr.main(profile, data, run), "pae_rpr")
+    val = load_dataset(data, with_val=True)[2]
+    apr = train_apr.load_apr(run / "apr.pt")
+    expected = perturbation_for(perturbation, apr_latents(run, "val", apr, data, val, SMOKE), val)
+    fitted_on_train = perturbation_for(dataclasses.replace(perturbation, source="fit"),
+                                       apr_latents(run, "train", apr, data, load_dataset(data)[1], SMOKE),
+                                       load_dataset(data)[1])
+    assert ckpt["perturbation"] == asdict(expected) != asdict(fitted_on_train)
+
+
+def test_rpr_fitted_to_validation_errors_needs_a_validation_split(smoke_run, tiny_dataset, tmp_path):
+    from training import train_rpr
+    from training.profiles import PerturbationConfig
+
+    run = _run_with_parents(smoke_run, tmp_path, "apr", "pae")
+    profile = _variant(rpr={"pairs": "perturbed", "perturbation": PerturbationConfig(source="fit_val")})
+    with pytest.raises(ValueError, match="needs a validation split"):
+        train_rpr.main(profile, tiny_dataset, run)
