@@ -38,7 +38,7 @@ class Split:
 
 
 def load_dataset(data_dir: str | Path, subset: float | None = None, seed: int = 0,
-                 with_val: bool = False) -> tuple[Split, ...]:
+                 with_val: bool = False) -> tuple[SceneList | Split, ...]:
     """(scene list, train split, test split), or (scene list, train, val, test) with `with_val`
     (val is empty for a dataset without one); `subset` keeps that fraction of each scene's train frames."""
     scene_list = SceneList.for_dataset(data_dir)
