@@ -61,7 +61,7 @@ class EagerPipeline:
             start = time.perf_counter()
             x_b3hw = self._input(image)
             after_pre = time.perf_counter()
-            scene_logp, pose_all, latent_x_all, latent_q_all = self.graphs["apr"](x_b3hw)
+            scene_logp, pose_all, latent_x_all, latent_q_all, *memory = self.graphs["apr"](x_b3hw)
             after_apr = time.perf_counter()
             scene_id = int(scene_logp[0].argmax())
             scene_b = torch.tensor([scene_id], dtype=torch.int64)
@@ -75,7 +75,7 @@ class EagerPipeline:
                 latent_x, latent_q = latent_x_all[:, scene_id], latent_q_all[:, scene_id]
                 for _ in range(iterations):
                     t0 = time.perf_counter()
-                    pose_b7, _ = self.graphs["refine_step"](latent_x, latent_q, pose_b7, scene_b)
+                    pose_b7, _ = self.graphs["refine_step"](latent_x, latent_q, pose_b7, scene_b, *memory)
                     refine_ms.append((time.perf_counter() - t0) * 1e3)
             timings["refine_step"] = refine_ms
             timings["iteration"] = iteration_costs(refine_ms, timings.get("image_encode"))
@@ -90,7 +90,7 @@ class EagerPipeline:
             start = time.perf_counter()
             x_b3hw = self._input(image)
             after_pre = time.perf_counter()
-            scene_logp, pose_all, _, _ = self.graphs["apr"](x_b3hw)
+            scene_logp, pose_all, *_ = self.graphs["apr"](x_b3hw)
             after_apr = time.perf_counter()
             scene_id = int(scene_logp[0].argmax())
             scene_b = torch.tensor([scene_id], dtype=torch.int64)
@@ -98,10 +98,16 @@ class EagerPipeline:
             reencode_ms, refine_ms = [], []
             for _ in range(iterations):
                 t0 = time.perf_counter()
-                latent_x_all, latent_q_all = encoder(x_b3hw)[-2:]  # both graphs end with the two latents
+                encoded = encoder(x_b3hw)
+                if self.rpr.config.uses_memory:  # the APR graph: latents, then the image tokens
+                    latent_x_all, latent_q_all, memory = encoded[-3:]
+                    extra = (memory,)
+                else:  # either graph ends with the two latents
+                    latent_x_all, latent_q_all = encoded[-2:]
+                    extra = ()
                 t1 = time.perf_counter()
                 pose_b7, _ = self.graphs["refine_step"](latent_x_all[:, scene_id], latent_q_all[:, scene_id],
-                                                        pose_b7, scene_b)
+                                                        pose_b7, scene_b, *extra)
                 t2 = time.perf_counter()
                 reencode_ms.append((t1 - t0) * 1e3)
                 refine_ms.append((t2 - t1) * 1e3)

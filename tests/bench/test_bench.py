@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -176,3 +177,22 @@ def test_cli_import_is_torch_free():
             "bad = [m for m in ('torch', 'onnxruntime', 'bench.measure') if m in sys.modules]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_eager_pipeline_of_a_tokens_bundle_matches_its_onnx_graphs(pipeline_tokens_run, pipeline_tokens_bundle):
+    """Eager torch on a "tokens" run passes the APR's image tokens to every refine step, in both flows."""
+    from PIL import Image
+
+    from bench.eager import EagerPipeline
+    from bench.sessions import GraphSessions
+
+    manifest = load_manifest(pipeline_tokens_bundle)
+    eager = EagerPipeline(pipeline_tokens_run, manifest)
+    sessions = GraphSessions(pipeline_tokens_bundle, manifest, threads=1)
+    with Image.open(pipeline_tokens_bundle / manifest.samples[0].file) as image:
+        image = image.convert("RGB")
+        once, _ = eager.localize(image, 2, threads=1)
+        naive, _ = eager.naive(image, 2, threads=1)
+        served, _ = sessions.naive(image, 2)
+    np.testing.assert_allclose(once, naive, atol=1e-5)
+    np.testing.assert_allclose(once, served, atol=1e-3)
