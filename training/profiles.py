@@ -204,8 +204,9 @@ CPU = Profile(
     # 7000 frames (198k pairs) ~ 1.6 min; its test pass (APR + refinement) ~ 2-4 min.
     rpr=RPRStage(
         optim=OptimConfig(batch_size=64, epochs=6, lr=1e-4, lr_step_epochs=4, max_steps_per_epoch=400),
-        # "tokens" (the RPR also attends to the APR's image tokens) refined better than "shared" on the validation
-        # split at every iteration count: 0.552 m / 9.28 deg against 0.562 m / 10.02 deg after 3 (APR 0.567 / 10.98).
+        # "tokens" (the RPR also attends to the APR's image tokens) refines better than "shared" on the validation
+        # split, two seeds each: after one step 0.540 / 0.539 m, 9.32 / 9.19 deg against 0.550 / 0.549 m,
+        # 10.26 / 10.53 deg (APR 0.567 m / 10.98 deg).
         model=PAERPRConfig(num_layers=2, visual_encoder="tokens"),
         # Perturbed pairs alone refine best at this scale (reports/paper-reproduction.md, "Training pairs"); four
         # per training image make 28k pairs an epoch, so the 400-step cap applies as with CamNet pairs.
