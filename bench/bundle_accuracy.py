@@ -23,7 +23,6 @@ carries them beside its own figures.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import asdict
 from pathlib import Path
@@ -33,10 +32,10 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from bench.report import write_or_print_json
 from larpose.bundle import load_manifest, write_manifest
 from larpose.data.index import load_split
 from larpose.data.scene_list import SceneList
-from larpose.fsio import atomic_write_json
 from larpose.metrics import pose_errors, summarize_by_scene
 from service.benchmarking import StageStats
 from service.pipeline import Localizer
@@ -191,11 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.record:
         for name, figures in runs.items():
             print(f"recorded in {record_metrics(figures['bundle']['dir'], figures)}")
-    if args.out is not None:
-        atomic_write_json(args.out, result)
-    else:
-        json.dump(result, sys.stdout, indent=1)
-        print()
+    write_or_print_json(args.out, result)
     return 0
 
 

@@ -29,8 +29,8 @@ import numpy as np
 
 from bench.http_load import ServerProcess, ServerSettings
 from larpose.argtypes import integer_at_least
+from bench.report import write_or_print_json
 from larpose.bundle import load_manifest
-from larpose.fsio import atomic_write_json
 from larpose.metrics import pose_errors
 from service.benchmarking import StageStats
 from service.settings import DEFAULT_BUNDLE_DIR
@@ -116,11 +116,7 @@ def main(argv: list[str] | None = None) -> int:
               f"request; max deviation from B=1 {d['max_position_m'] * 100:.2f} cm / {d['max_orientation_deg']:.2f} deg")
     result = {"bundle_id": manifest.bundle_id, "iterations": iterations, "threads": args.threads,
               "rounds": args.rounds, "seed": args.seed, "batches": figures}
-    if args.out is not None:
-        atomic_write_json(args.out, result)
-    else:
-        json.dump(result, sys.stdout, indent=1)
-        print()
+    write_or_print_json(args.out, result)
     return 0
 
 

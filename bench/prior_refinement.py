@@ -22,7 +22,6 @@ Medians are over all frames pooled. Prints figures and writes JSON; asserts noth
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -31,9 +30,9 @@ import numpy as np
 from PIL import Image
 
 from larpose.argtypes import integer_at_least
+from bench.report import write_or_print_json
 from larpose.bundle import load_manifest
 from larpose.data.index import load_split
-from larpose.fsio import atomic_write_json
 from larpose.metrics import pose_errors, rank_correlation
 from larpose.pose import join_pose, perturb_pose
 from service.pipeline import LocalizationResult, Localizer
@@ -192,11 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         "prior": prior_table(localizer, images, truth, scenes, rng),
         "confidence": confidence(localizer, images, truth, rng),
     }
-    if args.out is not None:
-        atomic_write_json(args.out, result)
-    else:
-        json.dump(result, sys.stdout, indent=1)
-        print()
+    write_or_print_json(args.out, result)
     return 0
 
 

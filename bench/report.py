@@ -9,10 +9,22 @@ from __future__ import annotations
 
 import importlib.util
 import io
+import json
+import sys
 from pathlib import Path
 from typing import Any
 
 from larpose.fsio import atomic_write_bytes, atomic_write_json, atomic_write_text
+
+
+def write_or_print_json(out: Path | None, result: Any) -> None:
+    """A benchmark's JSON result: written atomically to `out`, or printed when no file is named."""
+    if out is not None:
+        atomic_write_json(out, result)
+    else:
+        json.dump(result, sys.stdout, indent=1)
+        print()
+
 
 Results = dict[str, Any]
 PLOTS = ("stage_latency.png", "batch_throughput.png", "http_load.png", "service_rss.png")

@@ -78,8 +78,8 @@ def write_contact_sheet(path: Path, scene: Scene, root: Path, plans: list[Sequen
         ax.plot(xy[:1, 0], xy[:1, 1], "o", color=color, ms=3)
         if plan.split == "train":
             continue
-        step = slice(0, None, max(1, ARROW_EVERY // int(plan.frame_indices[1] - plan.frame_indices[0]))
-                     if len(plan.frame_indices) > 1 else 1)
+        stride = int(plan.frame_indices[1] - plan.frame_indices[0]) if len(plan.frame_indices) > 1 else 1
+        step = slice(0, None, max(1, ARROW_EVERY // stride))  # an arrow every ARROW_EVERY frames of the walk
         forward = plan.poses[step, :2, 2]
         ax.quiver(xy[step, 0], xy[step, 1], forward[:, 0], forward[:, 1], color=color, angles="xy",
                   scale_units="xy", scale=4.0, width=0.004)
