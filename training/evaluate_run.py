@@ -8,8 +8,8 @@ estimate (the database is the training labels the run was trained on, its subset
 Without rpr.pt only ``iterations=0`` (the APR alone) is possible. Beside them come the baselines
 of training.retrieval (chance, retrieval top-1 and top-k, the oracle nearest view), and every
 headline also as a ratio to chance. Where RUN_DIR/cache/ holds the
-frozen APR's outputs over the split (training.apr_cache, still valid for apr.pt) and the RPR uses
-the "shared" visual encoder, they stand in for running the APR on every image. Writes into
+frozen APR's outputs over the split (training.apr_cache, still valid for apr.pt) and the RPR reads
+the APR ("shared", or "tokens" with the image tokens cached), they stand in for running the APR on every image. Writes into
 RUN_DIR/eval/ (or `out`), atomically:
 
 - ``<split>_frames.csv``: one row per frame: image, scene, estimated scene, ground truth, and per
@@ -33,6 +33,8 @@ from typing import Literal
 
 import numpy as np
 
+from larpose.data.index import load_split
+from larpose.data.labels_csv import SPLITS
 from larpose.data.scene_list import SceneList
 from larpose.errors import CheckpointError, DatasetFormatError
 from larpose.fsio import atomic_write_json, atomic_write_text
@@ -40,7 +42,6 @@ from larpose.metrics import pose_errors
 from models.ms_transformer import MSTransformer
 from models.pae_rpr import PAERPR
 from training.checkpoint import check_same_dataset, dataset_hash, dataset_info, load_checkpoint, versions
-from larpose.data.index import load_split
 from training.datasets import FrameImages, Split, load_dataset
 from training.apr_cache import cached_apr_latents
 from training.evaluate import NEAREST_ROW, NON_POSE_KEYS, headline, localize_frames, score, uses_cached_apr
@@ -167,14 +168,14 @@ def main(run_dir: str | Path, data_dir: str | Path, *, iterations: int = 3, spli
     held-out test walks; DIR stays the training data); returns the summary JSON's path."""
     if iterations < 0:
         raise ValueError(f"iterations must be >= 0, got {iterations}")
-    if split not in ("train", "val", "test"):
-        raise ValueError(f"split must be 'train', 'val' or 'test', got {split!r}")
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     run_dir, data_dir = Path(run_dir), Path(data_dir)
     out_dir = Path(out) if out is not None else run_dir / "eval"
     start = time.perf_counter()
     scene_list = SceneList.for_dataset(data_dir)
     run = load_run(run_dir, data_dir, scene_list, with_rpr=iterations > 0)
-    splits = dict(zip(("train", "val", "test"), load_dataset(data_dir, run.subset, run.seed, with_val=True)[1:]))
+    splits = dict(zip(SPLITS, load_dataset(data_dir, run.subset, run.seed, with_val=True)[1:]))
     frames_dir = Path(frames_from) if frames_from is not None else data_dir
     if frames_from is not None:
         if SceneList.for_dataset(frames_dir).names != scene_list.names:
@@ -205,7 +206,7 @@ def main(run_dir: str | Path, data_dir: str | Path, *, iterations: int = 3, spli
         "methods": metrics,
         "headline": {k: {"position_m": p, "orientation_deg": r} for k, (p, r) in lines.items()},
         "ratio_to_chance": ratio_to_chance(lines),
-        "scene_accuracy": float(np.mean(estimates["scene"] == frames.scene_ids)) if len(frames) else float("nan"),
+        "scene_accuracy": float(np.mean(estimates["scene"] == frames.scene_ids)),
         "nearest_database": {"split": "train", "frames": len(train), "subset": run.subset, "seed": run.seed},
         "frames_csv": csv_path.name,
         "checkpoints": run.checkpoints,

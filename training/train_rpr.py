@@ -95,7 +95,7 @@ def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset:
 def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None) -> Path:
     start = time.perf_counter()
     stage = profile.rpr
-    scene_list, train, test = load_dataset(data_dir, subset, profile.seed)
+    scene_list, train, val, test = load_dataset(data_dir, subset, profile.seed, with_val=True)
     parents = parent_record(run_dir, "apr", "pae", data_dir=data_dir, scene_list=scene_list)
     apr = frozen(load_apr(run_dir / "apr.pt"))
     tokens = stage.model.uses_memory
@@ -113,7 +113,6 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     perturbation = None
     if stage.pairs in ("perturbed", "both"):
         if stage.perturbation.source == "fit_val":
-            val = load_dataset(data_dir, subset, profile.seed, with_val=True)[2]
             if len(val) == 0:
                 raise ValueError(f"perturbation source 'fit_val' needs a validation split; {data_dir} has none")
             perturbation = perturbation_for(stage.perturbation, apr_latents(run_dir, "val", apr, data_dir, val, profile),
