@@ -133,23 +133,45 @@ class EfficientNetLite0(nn.Module):
 
     def feature_channels(self, name: str) -> int:
         """Channel count of the named map (KeyError naming the known maps otherwise)."""
-        for info in self.feature_info:
-            if info["name"] == name:
-                return info["channels"]
-        raise KeyError(f"unknown feature {name!r}; known: {[i['name'] for i in self.feature_info]}")
+        return self._info(name)["channels"]
 
     def forward_features(
         self, x_b3hw: torch.Tensor, names: tuple[str, ...] = ("reduction_3", "reduction_4")
     ) -> dict[str, torch.Tensor]:
         """Named maps (B, C, H/r, W/r) for ``names``; stops after the deepest one requested."""
-        unknown = [n for n in names if n not in {info["name"] for info in self.feature_info}]
-        if unknown:
-            raise KeyError(f"unknown features {unknown}; known: {[i['name'] for i in self.feature_info]}")
-        wanted = {info["module"]: info["name"] for info in self.feature_info if info["name"] in names}
+        return self._maps_after(self.stem(x_b3hw), 0, names)
+
+    def features_from(self, name: str, map_bchw: torch.Tensor, names: tuple[str, ...]) -> dict[str, torch.Tensor]:
+        """forward_features continued from the named map (e.g. a cached one): the maps in ``names``, all deeper."""
+        return self._maps_after(map_bchw, self._first_stage_after(name), names)
+
+    def stages_after(self, name: str) -> list[nn.Module]:
+        """The built stages past the named map (what ``features_from`` runs)."""
+        return list(self.stages[self._first_stage_after(name):])
+
+    def _first_stage_after(self, name: str) -> int:
+        module = self._info(name)["module"]
+        if module == "head":
+            raise ValueError(f"{name!r} is the last map; nothing follows it")
+        return int(module.split(".")[1]) + 1
+
+    def _info(self, name: str) -> dict:
+        for info in self.feature_info:
+            if info["name"] == name:
+                return info
+        raise KeyError(f"unknown feature {name!r}; known: {[i['name'] for i in self.feature_info]}")
+
+    def _maps_after(self, x: torch.Tensor, first_stage: int, names: tuple[str, ...]) -> dict[str, torch.Tensor]:
+        """The maps in ``names`` of stages first_stage.. (and the head) run on x."""
+        wanted = {self._info(n)["module"]: n for n in names}
+        early = [n for module, n in wanted.items() if module != "head" and int(module.split(".")[1]) < first_stage]
+        if early:
+            raise ValueError(f"features {early} come before stage {first_stage}")
         out: dict[str, torch.Tensor] = {}
-        x = self.stem(x_b3hw)
-        for i, stage in enumerate(self.stages):
-            x = stage(x)
+        if not wanted:
+            return out
+        for i in range(first_stage, len(self.stages)):
+            x = self.stages[i](x)
             if f"stages.{i}" in wanted:
                 out[wanted[f"stages.{i}"]] = x
             if len(out) == len(wanted):

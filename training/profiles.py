@@ -48,13 +48,15 @@ class APRStage:
 
     backbone: "finetune" trains the Lite0 with the rest (the reference); "frozen" keeps its ImageNet
     weights and trains on its cached maps of `feature_views` augmented versions of every training
-    frame (training.feature_cache). rot_pool: MSTransformerConfig.rot_pool."""
+    frame (training.feature_cache); "tune_last" is "frozen" except for the layers between the
+    orientation map and the position map (Lite0 stages 3-4, /16), which are trained on the cached
+    orientation maps. Frozen batch-norm statistics throughout. rot_pool: MSTransformerConfig.rot_pool."""
 
     optim: OptimConfig = OptimConfig()
     layers: int = 6  # encoder and decoder layers of both branches
     dropout: float = 0.1
     pretrained_backbone: bool = True
-    backbone: Literal["finetune", "frozen"] = "finetune"
+    backbone: Literal["finetune", "frozen", "tune_last"] = "finetune"
     feature_views: int = 4
     rot_pool: int = 1
     s_x: float = 0.0
@@ -62,8 +64,8 @@ class APRStage:
     scene_loss_weight: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.backbone not in ("finetune", "frozen"):
-            raise ValueError(f"backbone must be 'finetune' or 'frozen', got {self.backbone!r}")
+        if self.backbone not in ("finetune", "frozen", "tune_last"):
+            raise ValueError(f"backbone must be 'finetune', 'frozen' or 'tune_last', got {self.backbone!r}")
         if self.feature_views < 1 or self.rot_pool < 1:
             raise ValueError("feature_views and rot_pool must be at least 1")
 

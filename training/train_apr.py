@@ -55,19 +55,30 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     images = FrameImages(data_dir, train.labels, profile.image, profile.seed)
     poses = torch.from_numpy(train.poses)
     scenes = torch.from_numpy(train.scene_ids)
-    if stage.backbone == "frozen":
+    cached = stage.backbone in ("frozen", "tune_last")
+    if cached:
         frozen(model.backbone)
         maps = backbone_features(run_dir, model, images, stage.feature_views, profile.eval_batch_size)
+    if stage.backbone == "tune_last":
+        for module in model.backbone.stages_after(config.feature_rot):
+            for p in module.parameters():
+                p.requires_grad_(True)
+    # The backbone's batch-norm statistics stay ImageNet's (eval mode) unless the whole backbone is fine-tuned.
+    train_modules = [model] if stage.backbone == "finetune" else [
+        module for name, module in model.named_children() if name != "backbone"]
 
     def batches(epoch: int) -> list[tuple[np.ndarray, np.ndarray | None]]:
         rows = epoch_batches(len(train), stage.optim.batch_size, profile.seed, epoch, stage.optim.max_steps_per_epoch)
-        views = epoch_views(profile.seed, epoch, len(train), stage.feature_views) if stage.backbone == "frozen" else None
+        views = epoch_views(profile.seed, epoch, len(train), stage.feature_views) if cached else None
         return [(r, views) for r in rows]
 
     def forward(rows: np.ndarray, views: np.ndarray | None, epoch: int):
         if views is None:
             return model(images.train_batch(rows, epoch), scenes[rows])
-        return model.decode(model.encode_maps(batch_maps(maps, views, rows)), scenes[rows])
+        batch = batch_maps(maps, views, rows)
+        if stage.backbone == "tune_last":
+            batch.update(model.backbone.features_from(config.feature_rot, batch[config.feature_rot], (config.feature_t,)))
+        return model.decode(model.encode_maps(batch), scenes[rows])
 
     def step(batch: tuple[np.ndarray, np.ndarray | None], epoch: int) -> dict[str, torch.Tensor]:
         rows, views = batch
@@ -87,6 +98,7 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
         seed=profile.seed,
         batches=batches,
         step=step,
+        train_modules=train_modules,
     )
     test_images = FrameImages(data_dir, test.labels, profile.image)
     latents = compute_apr_latents(model, test_images, test, profile.eval_batch_size, desc="apr test")

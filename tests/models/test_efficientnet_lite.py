@@ -136,3 +136,15 @@ def test_random_init_keeps_activations_alive():
     with torch.no_grad():
         out = model.forward_features(torch.randn(2, 3, 64, 64), ("reduction_5",))["reduction_5"]
     assert 0.1 < float(out.std()) < 10.0
+
+
+def test_features_from_a_map_continue_the_forward_pass():
+    torch.manual_seed(0)
+    net = EfficientNetLite0(last_feature="reduction_4").eval()
+    maps = net.forward_features(torch.randn(2, 3, 64, 64), ("reduction_2", "reduction_3", "reduction_4"))
+    resumed = net.features_from("reduction_2", maps["reduction_2"], ("reduction_3", "reduction_4"))
+    for name in ("reduction_3", "reduction_4"):
+        torch.testing.assert_close(resumed[name], maps[name], rtol=0, atol=0)
+    assert [id(m) for m in net.stages_after("reduction_3")] == [id(net.stages[3]), id(net.stages[4])]
+    with pytest.raises(ValueError, match="come before"):
+        net.features_from("reduction_3", maps["reduction_3"], ("reduction_2",))

@@ -62,6 +62,23 @@ def test_frozen_backbone_is_not_trained(smoke_run):
 
     state = load_checkpoint(smoke_run / "apr.pt")["state_dict"]
     fresh = MSTransformer(SMOKE.apr.model_config(2)).state_dict()
-    backbone = [k for k in state if k.startswith("backbone.") and "running" not in k and "num_batches" not in k]
-    assert backbone and all(torch.equal(state[k], fresh[k]) for k in backbone)
+    backbone = [k for k in state if k.startswith("backbone.")]
+    assert backbone and all(torch.equal(state[k], fresh[k]) for k in backbone)  # batch-norm statistics too
     assert not torch.equal(state["branch_t.input_proj.weight"], fresh["branch_t.input_proj.weight"])
+
+
+def test_tune_last_trains_only_the_stages_past_the_orientation_map(tiny_dataset, tmp_path):
+    import dataclasses
+
+    from training import train_apr
+    from training.checkpoint import load_checkpoint
+
+    profile = dataclasses.replace(SMOKE, apr=dataclasses.replace(SMOKE.apr, backbone="tune_last"))
+    state = load_checkpoint(train_apr.main(profile, tiny_dataset, tmp_path / "run"))["state_dict"]
+    fresh = MSTransformer(SMOKE.apr.model_config(2)).state_dict()
+    tuned = ("backbone.stages.3.", "backbone.stages.4.")  # reduction_3 is the output of stages.2
+    changed = {k for k in state if k.startswith("backbone.") and not torch.equal(state[k], fresh[k])}
+    assert changed and all(k.startswith(tuned) for k in changed)
+    assert not any("running" in k for k in changed)
+    assert any(k.startswith("backbone.stages.3.") for k in changed) and any(
+        k.startswith("backbone.stages.4.") for k in changed)
