@@ -17,7 +17,7 @@ from larpose.errors import MissingExtraError
 def register(subparsers: argparse._SubParsersAction) -> None:
     export = subparsers.add_parser(
         "export",
-        help="export a trained run to an ONNX model bundle (apr, image_encoder, refine_step)",
+        help="export a trained run to an ONNX model bundle (apr, image_encoder, refine_step, refine_unrolled)",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     export.add_argument("run_dir", type=Path, help="training run folder with the stages' checkpoints")
@@ -28,6 +28,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="default number of refinement iterations recorded in the manifest")
     export.add_argument("--max-iterations", type=integer_at_least(1), default=10,
                         help="most refinement iterations a request may ask for")
+    export.add_argument("--unroll", type=integer_at_least(2), default=3,
+                        help="refine steps of refine_unrolled.onnx, the graph that runs them in one call "
+                             "(a request for a multiple of N uses it; other counts run refine_step)")
     export.add_argument("--samples-per-scene", type=integer_at_least(1), default=1,
                         help="test-split images copied into the bundle per scene")
     export.add_argument("--data", type=Path, default=None,
@@ -41,6 +44,10 @@ def _export(args: argparse.Namespace) -> int:
         print(f"larpose export: error: --iterations {args.iterations} exceeds --max-iterations "
               f"{args.max_iterations}", file=sys.stderr)
         return 2
+    if args.unroll > args.max_iterations:
+        print(f"larpose export: error: --unroll {args.unroll} exceeds --max-iterations {args.max_iterations}",
+              file=sys.stderr)
+        return 2
     for module in ("torch", "onnx", "onnxscript", "onnxruntime"):
         if importlib.util.find_spec(module) is None:
             raise MissingExtraError("train", module)
@@ -52,6 +59,7 @@ def _export(args: argparse.Namespace) -> int:
         quantize=args.quantize,
         default_iterations=args.iterations,
         max_iterations=args.max_iterations,
+        unroll=args.unroll,
         samples_per_scene=args.samples_per_scene,
         data_dir=args.data,
         overwrite=args.overwrite,

@@ -7,6 +7,8 @@
    weights inside each .onnx file (one file per graph, no external data).
 3. Check every graph under onnxruntime against torch on the sample images (``CHECK_RTOL``,
    ``CHECK_ATOL``, the parity test's per-graph tolerance); a mismatch fails the export.
+   refine_unrolled.onnx chains `unroll` copies of refine_step.onnx (export.unroll) and is checked
+   against refine_step run `unroll` times under onnxruntime, same tolerances.
 4. Copy a few test-split images per scene into samples/ with their ground truth, write the scenes'
    top-down map from the training split (larpose.scene_map), and write the manifest
    (larpose.bundle.BundleManifest) with the run's measured test-split figures.
@@ -39,6 +41,7 @@ from tqdm import tqdm
 import larpose
 from larpose.bundle import (
     POSE_CONVENTION,
+    REFINE_UNROLLED,
     BundleManifest,
     DatasetInfo,
     Preprocess,
@@ -54,7 +57,8 @@ from larpose.errors import BundleError, CheckpointError, DatasetFormatError
 from larpose.scene_map import build_scene_map, write_scene_map
 from export.graphs import build_graphs
 from export.quantize import QUANTIZE_MODES, quantize_bundle, utc_now
-from export.signature import graph_signature, opset_of
+from export.signature import CHECK_ATOL, CHECK_RTOL, graph_signature, opset_of
+from export.unroll import write_unrolled
 from models import pose_torch
 from models.ms_transformer import MSTransformer
 from models.pae_rpr import PAERPR
@@ -69,7 +73,6 @@ log = logging.getLogger(__name__)
 OPSET = 18
 """The exporter's native opset (torchlib is written at 18): no version conversion step."""
 BATCH_DIM = "batch"
-CHECK_RTOL, CHECK_ATOL = 1e-3, 1e-5
 STAGE_FILES = {"apr": "apr.pt", "pae": "pae.pt", "rpr": "rpr.pt"}
 """Run stage -> checkpoint file in RUN_DIR (what ``larpose train all`` writes)."""
 _QUIET_LOGGERS = (
@@ -229,6 +232,7 @@ def main(
     *,
     default_iterations: int = 3,
     max_iterations: int = 10,
+    unroll: int = 3,
     samples_per_scene: int = 1,
     data_dir: str | Path | None = None,
     overwrite: bool = False,
@@ -237,11 +241,14 @@ def main(
 
     `data_dir`: the dataset the run was trained on (default: the folder recorded in the
     checkpoints); its labels must hash as recorded. Samples come from its test split.
+    `unroll`: N of the refine_unrolled graph (N refine steps in one call; 2 <= N <= max_iterations).
     """
     if quantize is not None and quantize not in QUANTIZE_MODES:
         raise ValueError(f"unknown quantization {quantize!r}; choose one of {QUANTIZE_MODES}")
     if not 0 < default_iterations <= max_iterations:
         raise ValueError(f"need 0 < default_iterations ({default_iterations}) <= max_iterations ({max_iterations})")
+    if not 2 <= unroll <= max_iterations:
+        raise ValueError(f"need 2 <= unroll ({unroll}) <= max_iterations ({max_iterations})")
     if samples_per_scene < 1:
         raise ValueError(f"samples_per_scene must be >= 1, got {samples_per_scene}")
     out_dir = Path(out_dir)
@@ -294,6 +301,9 @@ def main(
             log.info("%s: exported in %.1f s, %.1f MB, max |onnxruntime - torch| %.2g",
                      name, time.perf_counter() - t0, path.stat().st_size / 1e6, diff)
             specs[name] = graph_spec(tmp, path.name, *graph_signature(path))
+        names = graph_io(run.rpr.config.visual_encoder)["refine_step"][0]
+        specs[REFINE_UNROLLED] = write_unrolled(tmp, specs["refine_step"], unroll,
+                                                {k: v.numpy() for k, v in zip(names, examples["refine_step"])})
 
         training = {
             stage: {k: ckpt[k] for k in ("kind", "model_config", "train_config", "epoch", "step", "versions")}

@@ -8,6 +8,10 @@ of the EfficientNet backbone stay float32: dynamic quantization turns them into 
 ran about twice as slow as the float convolutions on the CPU execution provider (measured while
 writing this module), and dynamic quantization leaves Gemm nodes alone. ``MatMulConstBOnly``
 keeps attention's activation-by-activation products in float32.
+
+A bundle's refine_unrolled graph is not quantized itself (the quantizer gives each of its N copies of
+a weight its own int8 copy, and left most of them float32 when tried): it is chained anew from the
+quantized refine_step (export.unroll), so it runs exactly the int8 steps.
 """
 
 from __future__ import annotations
@@ -21,7 +25,16 @@ from typing import Literal
 from tqdm import tqdm
 
 from export.signature import graph_signature
-from larpose.bundle import MANIFEST_NAME, BundleManifest, bundle_id_for, graph_spec, load_manifest, write_bundle
+from export.unroll import write_unrolled
+from larpose.bundle import (
+    MANIFEST_NAME,
+    REFINE_UNROLLED,
+    BundleManifest,
+    bundle_id_for,
+    graph_spec,
+    load_manifest,
+    write_bundle,
+)
 from larpose.errors import BundleError
 
 log = logging.getLogger(__name__)
@@ -77,7 +90,8 @@ def quantize_bundle(src_dir: str | Path, out_dir: str | Path, mode: QuantizeMode
 
     def build(tmp: Path) -> BundleManifest:
         specs = {}
-        for name, spec in tqdm(manifest.graphs.items(), desc=f"quantize {mode}", unit="graph"):
+        quantized = {name: spec for name, spec in manifest.graphs.items() if name != REFINE_UNROLLED}
+        for name, spec in tqdm(quantized.items(), desc=f"quantize {mode}", unit="graph"):
             path = quantize_graph(src_dir / spec.file, tmp / spec.file, mode)
             inputs, outputs = graph_signature(path)
             if inputs != spec.inputs or outputs != spec.outputs:
@@ -85,6 +99,8 @@ def quantize_bundle(src_dir: str | Path, out_dir: str | Path, mode: QuantizeMode
             log.info("%s: quantized (%s), %.1f MB -> %.1f MB", name, mode,
                      (src_dir / spec.file).stat().st_size / 1e6, path.stat().st_size / 1e6)
             specs[name] = graph_spec(tmp, spec.file, inputs, outputs)
+        if manifest.unrolled_iterations is not None:
+            specs[REFINE_UNROLLED] = write_unrolled(tmp, specs["refine_step"], manifest.unrolled_iterations)
         for file in [s.file for s in manifest.samples] + ([manifest.scene_map.file] if manifest.scene_map else []):
             (tmp / file).parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(src_dir / file, tmp / file)

@@ -1,4 +1,5 @@
-"""Graph signatures read from ONNX files, as the manifest's TensorSpecs (torch-free)."""
+"""Graph signatures read from ONNX files, as the manifest's TensorSpecs, and the tolerance graphs are
+checked with (torch-free)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,11 @@ import onnx
 
 from larpose.bundle import TensorSpec
 from larpose.errors import BundleError
+
+CHECK_RTOL, CHECK_ATOL = 1e-3, 1e-5
+"""How far a graph's outputs may differ from what they are checked against (torch, or refine_step's
+steps for refine_unrolled): |got - want| <= CHECK_ATOL + CHECK_RTOL * |want|, the parity test's
+per-graph tolerance."""
 
 _ONNX_DTYPES = {onnx.TensorProto.FLOAT: "float32", onnx.TensorProto.INT64: "int64"}
 

@@ -10,10 +10,15 @@ lists and a few sample images::
     refine_step.onnx       latent_x, latent_q [batch,256], pose [batch,7], scene int64 [batch]
                            -> refined_pose [batch,7] (q unit, w >= 0), rel_pose [batch,7] (raw)
 
-With ``visual_encoder == "tokens"`` the APR also outputs ``memory`` [batch,M,256] (its image
-tokens) and refine_step takes it as a fifth input: computed once per image, read by every step.
+    refine_unrolled.onnx   (optional) refine_step's inputs -> refined_poses [batch,N,7], rel_poses
+                           [batch,N,7]: N refine steps in one graph call, each step's outputs in order
+                           (N = ``BundleManifest.unrolled_iterations``, the static dimension 1)
     samples/*.png          test-split images, ground truth in ``manifest.samples``
     scene_map.json         (optional) the scenes' top-down maps, ``larpose.scene_map``
+
+With ``visual_encoder == "tokens"`` the APR also outputs ``memory`` [batch,M,256] (its image
+tokens) and refine_step (and refine_unrolled) take it as a fifth input: computed once per image,
+read by every step.
 
 Poses are 7-vectors ``[t (3), q (4)]``: t the camera centre in the world frame (metres), q the
 camera-to-world rotation, w first (see ``larpose.pose``). H = W = ``preprocess.crop_size``.
@@ -44,12 +49,17 @@ GRAPH_NAMES = {
     "paper": ("apr", "image_encoder", "refine_step"),
     "tokens": ("apr", "refine_step"),
 }
-"""Graphs a bundle must list, per visual-encoder mode (and no others)."""
+"""Graphs a bundle must list, per visual-encoder mode (besides OPTIONAL_GRAPHS, no others)."""
+REFINE_UNROLLED = "refine_unrolled"
+OPTIONAL_GRAPHS = (REFINE_UNROLLED,)
+"""Graphs a bundle may list in any mode: refine_unrolled runs N refine steps in one call (the fixed
+per-call cost of onnxruntime paid once); the service falls back to refine_step for other counts."""
 
 GRAPH_IO = {
     "apr": (("image",), ("scene_logp", "pose_all", "latent_x_all", "latent_q_all")),
     "image_encoder": (("image",), ("latent_x_all", "latent_q_all")),
     "refine_step": (("latent_x", "latent_q", "pose", "scene"), ("refined_pose", "rel_pose")),
+    REFINE_UNROLLED: (("latent_x", "latent_q", "pose", "scene"), ("refined_poses", "rel_poses")),
 }
 """Input and output tensor names of each graph, in order ("shared" and "paper" bundles). The refined
 pose is named ``refined_pose``, not ``pose``: ONNX forbids a graph output with the name of a graph input."""
@@ -60,11 +70,12 @@ MEMORY = "memory"
 
 def graph_io(visual_encoder: str) -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
     """GRAPH_IO of a bundle's visual-encoder mode: "tokens" adds MEMORY to the APR's outputs and
-    to refine_step's inputs."""
+    to the refine graphs' inputs."""
     if visual_encoder != "tokens":
         return GRAPH_IO
-    (apr_in, apr_out), (refine_in, refine_out) = GRAPH_IO["apr"], GRAPH_IO["refine_step"]
-    return {"apr": (apr_in, apr_out + (MEMORY,)), "refine_step": (refine_in + (MEMORY,), refine_out)}
+    (apr_in, apr_out) = GRAPH_IO["apr"]
+    refine = {name: (GRAPH_IO[name][0] + (MEMORY,), GRAPH_IO[name][1]) for name in ("refine_step", REFINE_UNROLLED)}
+    return {"apr": (apr_in, apr_out + (MEMORY,))} | refine
 
 POSE_CONVENTION = (
     "pose = [t (3), q (4)]: t is the camera centre in the world frame in metres; q is the "
@@ -185,7 +196,8 @@ class BundleManifest(_Strict):
         "'tokens': the APR's latents and its image tokens (memory)"
     )
     preprocess: Preprocess
-    graphs: dict[str, GraphSpec] = Field(description="ONNX graphs by role: apr, refine_step[, image_encoder]")
+    graphs: dict[str, GraphSpec] = Field(description="ONNX graphs by role: apr, refine_step[, image_encoder]"
+                                                    "[, refine_unrolled]")
     opset: int = Field(gt=0, description="ONNX opset of every graph")
     default_iterations: int = Field(ge=0, description="refinement steps when a request names none")
     max_iterations: int = Field(ge=0, description="largest number of refinement steps a request may ask")
@@ -207,9 +219,10 @@ class BundleManifest(_Strict):
         if len(set(self.scenes)) != len(self.scenes):
             raise ValueError(f"scene names repeat: {self.scenes}")
         expected = set(GRAPH_NAMES[self.visual_encoder])
-        if set(self.graphs) != expected:
+        if not expected <= set(self.graphs) <= expected | set(OPTIONAL_GRAPHS):
             raise ValueError(
-                f"visual_encoder {self.visual_encoder!r} needs graphs {sorted(expected)}, got {sorted(self.graphs)}"
+                f"visual_encoder {self.visual_encoder!r} needs graphs {sorted(expected)} (optional: "
+                f"{', '.join(OPTIONAL_GRAPHS)}), got {sorted(self.graphs)}"
             )
         for name, graph in self.graphs.items():
             want_in, want_out = graph_io(self.visual_encoder)[name]
@@ -220,10 +233,23 @@ class BundleManifest(_Strict):
                 )
         if self.default_iterations > self.max_iterations:
             raise ValueError(f"default_iterations {self.default_iterations} > max_iterations {self.max_iterations}")
+        if REFINE_UNROLLED in self.graphs:
+            shapes = [t.shape for t in self.graphs[REFINE_UNROLLED].outputs]
+            steps = shapes[0][1] if len(shapes[0]) == 3 else None
+            if not isinstance(steps, int) or not 2 <= steps <= self.max_iterations or any(
+                    shape[1:] != [steps, 7] for shape in shapes):
+                raise ValueError(f"{REFINE_UNROLLED} outputs have shapes {shapes}; the contract needs "
+                                 f"[batch, N, 7] with a static 2 <= N <= max_iterations ({self.max_iterations})")
         for sample in self.samples:
             if sample.scene not in self.scenes:
                 raise ValueError(f"sample {sample.file} names unknown scene {sample.scene!r}")
         return self
+
+    @property
+    def unrolled_iterations(self) -> int | None:
+        """N of the refine_unrolled graph (refine steps per call); None when the bundle has none."""
+        spec = self.graphs.get(REFINE_UNROLLED)
+        return None if spec is None else int(spec.outputs[0].shape[1])
 
     def scene_id(self, name: str) -> int:
         """Index of scene `name`; ValueError listing the known scenes otherwise."""

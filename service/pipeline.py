@@ -5,7 +5,10 @@ requested one -> start pose = pose_all[scene], or the caller's prior pose; image
 latent_*_all[scene] ("shared") or ``image_encoder`` outputs[scene] ("paper", run once per
 request, only when refining) ->
 N times ``refine_step(latents, pose, scene)`` -> final pose. The image is encoded once; each
-iteration runs only the small refine graph. The size of the last step (how far it moved the
+iteration runs only the small refine graph. A bundle with ``refine_unrolled`` (K steps in one graph)
+runs K of the N steps per call of it while at least K remain, the rest through refine_step: the
+fixed per-call cost of onnxruntime is paid once per K steps. Every step's pose is returned either way;
+the steps of one call share its time evenly in ``StageTimings.refine_ms``. The size of the last step (how far it moved the
 pose) is reported with a ``converged`` flag by a ``ConvergenceRule``.
 
 Session options (one session per graph, created once, after any worker fork):
@@ -33,7 +36,7 @@ import numpy as np
 import onnxruntime as ort
 from PIL import Image
 
-from larpose.bundle import MEMORY, BundleManifest, GraphSpec, graph_io, load_manifest
+from larpose.bundle import MEMORY, REFINE_UNROLLED, BundleManifest, GraphSpec, graph_io, load_manifest
 from larpose.errors import BundleError
 from larpose.pose import normalize_pose, orientation_error_deg, position_error_m
 from larpose.preprocess import preprocess_image
@@ -72,7 +75,7 @@ class StageTimings:
     image_encode_ms: float | None = None
     """Only in "paper" mode, and only when at least one iteration runs."""
     refine_ms: list[float] = field(default_factory=list)
-    """One entry per iteration."""
+    """One entry per iteration; iterations run in one refine_unrolled call share its time evenly."""
     total_ms: float = 0.0
     """From the start of preprocessing to the end of the last iteration."""
 
@@ -158,8 +161,11 @@ class Localizer:
     """A bundle's graphs loaded into onnxruntime sessions; `localize_batch` runs B images at once."""
 
     def __init__(self, bundle_dir: str | Path, manifest: BundleManifest, threads: int,
-                 convergence: ConvergenceRule = ConvergenceRule()):
+                 convergence: ConvergenceRule = ConvergenceRule(), use_unrolled: bool = True):
         self.bundle_dir = Path(bundle_dir)
+        self.use_unrolled = use_unrolled
+        """Whether refinement uses the bundle's refine_unrolled graph (when it has one); False runs
+        every step through refine_step (what the benchmark compares it with)."""
         self.manifest = manifest
         self._io = graph_io(manifest.visual_encoder)
         self.threads = threads
@@ -168,6 +174,8 @@ class Localizer:
         options = session_options(threads)
         self._sessions: dict[str, ort.InferenceSession] = {}
         for name, spec in manifest.graphs.items():
+            if name == REFINE_UNROLLED and not use_unrolled:
+                continue
             path = self.bundle_dir / spec.file
             try:
                 session = ort.InferenceSession(str(path), sess_options=options,
@@ -263,15 +271,18 @@ class Localizer:
                 "latent_q": np.ascontiguousarray(latent_q_all[rows, scene_ids]),
                 "scene": scene_ids,
             } | ({MEMORY: memory[0]} if memory else {})
-            refine = self._sessions["refine_step"]
-            for _ in range(iterations):
+            done = 0
+            while done < iterations:
                 step_start = time.perf_counter()
-                input_b7 = pose_b7
-                pose_b7, rel_pose_b7 = refine.run(list(self._io["refine_step"][1]), {**feeds, "pose": input_b7})
-                timings.refine_ms.append((time.perf_counter() - step_start) * 1e3)
+                poses, rels, input_b7 = self._refine_call(feeds, pose_b7, iterations - done)
+                pose_b7 = poses[-1]
+                elapsed_ms = (time.perf_counter() - step_start) * 1e3
+                timings.refine_ms.extend([elapsed_ms / len(poses)] * len(poses))
                 if trace:
                     for i in rows:
-                        steps[i].append(RefineStep(Pose.from_vector(pose_b7[i]), Pose.from_vector(rel_pose_b7[i])))
+                        steps[i].extend(RefineStep(Pose.from_vector(p[i]), Pose.from_vector(r[i]))
+                                        for p, r in zip(poses, rels))
+                done += len(poses)
             last_step_m = position_error_m(pose_b7[:, :3], input_b7[:, :3])
             last_step_deg = orientation_error_deg(pose_b7[:, 3:], input_b7[:, 3:])
         timings.total_ms = (time.perf_counter() - start) * 1e3
@@ -297,9 +308,29 @@ class Localizer:
             ))
         return results
 
+    def _refine_call(self, feeds: dict[str, np.ndarray], pose_b7: np.ndarray, remaining: int
+                     ) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+        """One refine graph call from `pose_b7`: refine_unrolled when at least its N steps remain,
+        else refine_step. Returns each step's pose and raw relative pose (B, 7), and the last
+        step's input pose."""
+        steps = self.manifest.unrolled_iterations
+        if self.use_unrolled and steps is not None and remaining >= steps:
+            poses_bn7, rels_bn7 = self._sessions[REFINE_UNROLLED].run(
+                list(self._io[REFINE_UNROLLED][1]), {**feeds, "pose": pose_b7})
+            poses = [np.ascontiguousarray(poses_bn7[:, k]) for k in range(steps)]
+            return poses, [rels_bn7[:, k] for k in range(steps)], poses[-2]
+        refined_b7, rel_b7 = self._sessions["refine_step"].run(list(self._io["refine_step"][1]),
+                                                               {**feeds, "pose": pose_b7})
+        return [refined_b7], [rel_b7], pose_b7
+
     def warm_up(self, runs: int, iterations: int) -> None:
-        """Run the whole pipeline `runs` times on a mid-grey image (first-run allocations, caches)."""
+        """Run the whole pipeline `runs` times on a mid-grey image (first-run allocations, caches),
+        with `iterations` steps and, when it is used, the unrolled graph's step count too."""
         size = self.manifest.preprocess.resize_shorter
         image = Image.new("RGB", (size, size), (128, 128, 128))
+        counts = {iterations}
+        if self.use_unrolled and self.manifest.unrolled_iterations is not None:
+            counts.add(self.manifest.unrolled_iterations)
         for _ in range(runs):
-            self.localize(image, iterations=iterations)
+            for count in sorted(counts):
+                self.localize(image, iterations=count)

@@ -181,3 +181,47 @@ def test_tokens_bundles_pass_the_image_tokens_from_the_apr_to_the_refine_step(tm
     plain = _build(tmp_path)
     with pytest.raises(ValueError, match="the contract names inputs"):  # a shared bundle's graphs lack memory
         BundleManifest(**dict(plain.model_dump(), visual_encoder="tokens"))
+
+
+def _with_unrolled(tmp: Path, manifest: BundleManifest, steps, extra_shape=None) -> dict:
+    """`manifest` as a dict with a refine_unrolled graph whose outputs have shape [batch, steps, 7]."""
+    from larpose.bundle import REFINE_UNROLLED
+
+    (tmp / "refine_unrolled.onnx").write_bytes(b"unrolled-graph")
+    inputs, outputs = GRAPH_IO[REFINE_UNROLLED]
+    shape = extra_shape if extra_shape is not None else ["batch", steps, 7]
+    spec = graph_spec(tmp, "refine_unrolled.onnx",
+                      [TensorSpec(name=n, dtype="int64" if n == "scene" else "float32", shape=["batch"])
+                       for n in inputs],
+                      [TensorSpec(name=n, dtype="float32", shape=shape) for n in outputs])
+    raw = manifest.model_dump()
+    raw["graphs"][REFINE_UNROLLED] = spec.model_dump()
+    return raw
+
+
+def test_refine_unrolled_is_optional_and_carries_its_step_count(tmp_path: Path):
+    from larpose.bundle import REFINE_UNROLLED, graph_io
+
+    plain = _build(tmp_path)
+    assert plain.unrolled_iterations is None
+    unrolled = BundleManifest(**_with_unrolled(tmp_path, plain, 3))
+    assert unrolled.unrolled_iterations == 3
+    assert unrolled.files()[-2:] == ["refine_unrolled.onnx", "samples/a-000.png"]
+    # It takes refine_step's inputs in every mode, the image tokens included in "tokens" mode.
+    for mode in ("shared", "paper", "tokens"):
+        assert graph_io(mode)[REFINE_UNROLLED][0] == graph_io(mode)["refine_step"][0]
+    assert graph_io("tokens")[REFINE_UNROLLED][1] == ("refined_poses", "rel_poses")
+
+
+@pytest.mark.parametrize("steps, shape", [(1, None), (9, None), ("n", None), (3, ["batch", 3, 6]), (3, ["batch", 7])])
+def test_rejects_refine_unrolled_without_a_static_step_count_in_range(tmp_path: Path, steps, shape):
+    raw = _with_unrolled(tmp_path, _build(tmp_path), steps, shape)
+    with pytest.raises(ValueError, match=r"refine_unrolled outputs have shapes .* static 2 <= N <= max_iterations \(8\)"):
+        BundleManifest(**raw)
+
+
+def test_rejects_unknown_graphs(tmp_path: Path):
+    raw = _build(tmp_path).model_dump()
+    raw["graphs"]["refine_twice"] = raw["graphs"]["refine_step"]
+    with pytest.raises(ValueError, match="optional: refine_unrolled"):
+        BundleManifest(**raw)

@@ -48,7 +48,7 @@ def test_manifest_describes_the_run(pipeline_bundle, pipeline_run, pipeline_data
 
     assert manifest.scenes == scenes
     assert manifest.visual_encoder == "shared"
-    assert set(manifest.graphs) == {"apr", "refine_step"}
+    assert set(manifest.graphs) == {"apr", "refine_step", "refine_unrolled"} and manifest.unrolled_iterations == 3
     assert (manifest.preprocess.resize_shorter, manifest.preprocess.crop_size) == (image.resize, image.crop)
     assert manifest.preprocess.mean == image.mean and manifest.preprocess.std == image.std
     assert (manifest.opset, manifest.default_iterations, manifest.max_iterations) == (OPSET, 3, 10)
@@ -157,7 +157,7 @@ def test_paper_mode_exports_its_own_image_encoder(pipeline_paper_bundle, pipelin
 
     paper = load_manifest(pipeline_paper_bundle)
     assert paper.visual_encoder == "paper"
-    assert set(paper.graphs) == {"apr", "image_encoder", "refine_step"}
+    assert set(paper.graphs) == {"apr", "image_encoder", "refine_step", "refine_unrolled"}
     encoder = paper.graphs["image_encoder"]
     assert [t.name for t in encoder.inputs] == ["image"]
     assert [(t.name, t.shape) for t in encoder.outputs] == [
@@ -185,6 +185,11 @@ def test_quantized_bundle_loads_and_runs(pipeline_bundle, tmp_path):
         ops = {node.op_type for node in onnx.load(str(out / spec.file)).graph.node}
         assert {"DynamicQuantizeLinear", "MatMulInteger"} <= ops
         assert (out / spec.file).stat().st_size < 0.6 * (pipeline_bundle / spec.file).stat().st_size
+    # refine_unrolled is chained from the int8 refine_step: its weights are stored once, not per step.
+    weights = {name: {init.name for init in onnx.load(str(out / int8.graphs[name].file)).graph.initializer}
+               for name in ("refine_step", "refine_unrolled")}
+    assert weights["refine_step"] <= weights["refine_unrolled"]
+    assert (out / "refine_unrolled.onnx").stat().st_size < 1.1 * (out / "refine_step.onnx").stat().st_size
 
     assert (out / int8.scene_map.file).read_bytes() == (pipeline_bundle / fp32.scene_map.file).read_bytes()
     localizers = [Localizer.from_bundle(b, threads=1) for b in (pipeline_bundle, out)]

@@ -1,7 +1,7 @@
 """The exported bundle under onnxruntime reproduces the torch reference pipeline.
 
 ONNX side: the service's ``Localizer`` (preprocess in numpy/Pillow, apr.onnx once, the image
-encoded once, refine_step.onnx three times). Torch side: ``training.evaluate.localize_batch``
+encoded once, then refine_unrolled.onnx once, or refine_step.onnx three times). Torch side: ``training.evaluate.localize_batch``
 (training's test transform) and the paper's test loop, where the query image goes through the
 encoder again on every iteration (``recompute_reference``). Held-out images only: the bundle's
 samples (the export's tracing and check inputs) are left out. Tolerances: the whole pipeline
@@ -20,7 +20,7 @@ pytest.importorskip("onnxruntime")
 import onnxruntime as ort  # noqa: E402
 
 from export.graphs import build_graphs  # noqa: E402
-from larpose.bundle import graph_io, load_manifest  # noqa: E402
+from larpose.bundle import REFINE_UNROLLED, graph_io, load_manifest  # noqa: E402
 from larpose.data.index import load_split  # noqa: E402
 from larpose.metrics import pose_errors  # noqa: E402
 from models import pose_torch  # noqa: E402
@@ -87,12 +87,14 @@ def recompute_reference(apr, rpr, images, iterations: int) -> list:
     return poses
 
 
-def test_pipeline_matches_torch_reference_after_three_iterations(exported, pipeline_dataset):
+@pytest.mark.parametrize("use_unrolled", [True, False], ids=["refine_unrolled", "refine_step"])
+def test_pipeline_matches_torch_reference_after_three_iterations(exported, pipeline_dataset, use_unrolled):
     apr, rpr, bundle_dir, test, rows, images = exported
     torch_poses, torch_scene = localize_batch(apr, rpr, images, ITERATIONS)
     for a, b in zip(torch_poses, recompute_reference(apr, rpr, images, ITERATIONS)):
         torch.testing.assert_close(a, b)  # float32 defaults: encoding once changes nothing but rounding
-    localizer = Localizer.from_bundle(bundle_dir, threads=1)
+    localizer = Localizer(bundle_dir, load_manifest(bundle_dir), threads=1, use_unrolled=use_unrolled)
+    assert localizer.manifest.unrolled_iterations == ITERATIONS  # the fixtures' export default
     results = [localizer.localize(load_rgb(pipeline_dataset / test.img_path[r]), ITERATIONS, trace=True) for r in rows]
 
     assert [r.scene_id for r in results] == torch_scene.tolist()
@@ -127,8 +129,9 @@ def _assert_graph_matches(session: ort.InferenceSession, name: str, module, inpu
 
 def test_every_graph_matches_its_torch_module(exported):
     apr, rpr, bundle_dir, test, rows, images = exported
+    manifest = load_manifest(bundle_dir)
     graphs = build_graphs(apr, rpr)
-    assert set(graphs) == set(load_manifest(bundle_dir).graphs)
+    assert set(graphs) | {REFINE_UNROLLED} == set(manifest.graphs)  # refine_unrolled: refine_step's own steps
     mode = rpr.config.visual_encoder
     _assert_graph_matches(_session(bundle_dir, "apr"), "apr", graphs["apr"], (images,), mode)
     if "image_encoder" in graphs:
@@ -144,3 +147,28 @@ def test_every_graph_matches_its_torch_module(exported):
                           mode)
     _assert_graph_matches(_session(bundle_dir, "refine_step"), "refine_step", graphs["refine_step"],
                           tuple(t[:1] for t in refine_inputs), mode)
+
+
+def test_unrolled_graph_equals_its_steps_run_one_by_one(exported):
+    """refine_unrolled (N steps in one call) against refine_step run N times under onnxruntime, from
+    raw APR poses: every step's pose and relative pose within the per-graph tolerance."""
+    apr, rpr, bundle_dir, test, rows, images = exported
+    mode = rpr.config.visual_encoder
+    steps = load_manifest(bundle_dir).unrolled_iterations
+    with torch.no_grad():
+        encoded = apr.encode(images)
+        out = apr.decode(encoded)
+        latents = (out.latent_x, out.latent_q) if rpr.visual_encoder is None else rpr.encode_image(images, out.scene)
+    inputs = [t.numpy() for t in (*latents, out.pose, out.scene)] + (
+        [encoded.memory.numpy()] if rpr.config.uses_memory else [])
+    names = graph_io(mode)["refine_step"][0]
+    feeds = dict(zip(names, inputs))
+    poses_bn7, rels_bn7 = _session(bundle_dir, REFINE_UNROLLED).run(None, feeds)
+    assert poses_bn7.shape == rels_bn7.shape == (len(images), steps, 7)
+    single = _session(bundle_dir, "refine_step")
+    pose_b7 = feeds["pose"]
+    for k in range(steps):
+        pose_b7, rel_b7 = single.run(None, {**feeds, "pose": pose_b7})
+        np.testing.assert_allclose(poses_bn7[:, k], pose_b7, rtol=GRAPH_RTOL, atol=GRAPH_ATOL, err_msg=f"step {k}")
+        np.testing.assert_allclose(rels_bn7[:, k], rel_b7, rtol=GRAPH_RTOL, atol=GRAPH_ATOL, err_msg=f"step {k}")
+    assert np.abs(poses_bn7[:, -1, :3] - poses_bn7[:, 0, :3]).max() > 10 * GRAPH_ATOL  # the steps differ

@@ -1,8 +1,8 @@
 """Service test fixtures: real ONNX bundles exported from the project's models, and apps over them.
 
 ``tiny_bundle`` / ``tiny_paper_bundle`` export UNTRAINED, randomly initialised (seeded) models: an
-MS-Transformer APR with one layer per branch and no ImageNet weights, a PAE and a one-layer PAE-RPR,
-64x64 crop, two scenes, with ``torch.onnx.export(dynamo=True)`` into single-file graphs, and write
+MS-Transformer APR with one layer per branch and no ImageNet weights, a PAE and a one-layer PAE-RPR
+(refine_step, and refine_unrolled chaining two of its steps), 64x64 crop, two scenes, with ``torch.onnx.export(dynamo=True)`` into single-file graphs, and write
 them with ``larpose.bundle.write_bundle`` exactly as the bundle contract describes (the "paper"
 bundle reuses the shared one's apr and refine_step graphs and adds an exported image_encoder). Their poses mean
 nothing; the tests check schemas, consistency and errors, never accuracy. The sample images are
@@ -33,6 +33,7 @@ from PIL import Image
 
 from larpose.bundle import (
     POSE_CONVENTION,
+    REFINE_UNROLLED,
     BundleManifest,
     GraphSpec,
     Preprocess,
@@ -51,6 +52,8 @@ CROP = 64
 RESIZE_SHORTER = 72
 OPSET = 18
 LATENT = 256
+UNROLLED = 2
+"""Steps of the tiny bundles' refine_unrolled graph."""
 
 
 def _f32(name: str, *shape: int | str) -> TensorSpec:
@@ -88,6 +91,7 @@ def _export_shared_bundle(out_dir: Path) -> Path:
     torch = pytest.importorskip("torch")
     from torch import nn
 
+    from export.unroll import write_unrolled
     from models import pose_torch
     from models.ms_transformer import MSTransformer
     from models.pae_rpr import PAERPR, PAERPRConfig
@@ -140,6 +144,7 @@ def _export_shared_bundle(out_dir: Path) -> Path:
                 tmp, "refine_step",
             ),
         }
+        graphs[REFINE_UNROLLED] = write_unrolled(tmp, graphs["refine_step"], UNROLLED)
         rng = np.random.default_rng(7)
         (tmp / "samples").mkdir()
         samples = []

@@ -92,6 +92,39 @@ def test_last_step_is_the_last_iterations_move_and_sets_converged(tiny_bundle, r
     assert not Localizer.from_bundle(tiny_bundle, threads=1, convergence=strict).localize(rgb, iterations=3).converged
 
 
+def test_the_unrolled_graph_gives_the_single_steps_answers(tiny_bundle, rng, tmp_path):
+    """Every iteration count, run through refine_unrolled (2 steps a call) where it fits and refine_step
+    for the rest, against refine_step alone and against a bundle that lacks refine_unrolled."""
+    from larpose.bundle import REFINE_UNROLLED, load_manifest, write_manifest
+
+    manifest = load_manifest(tiny_bundle)
+    assert manifest.unrolled_iterations == 2
+    without = tmp_path / "without"
+    shutil.copytree(tiny_bundle, without)
+    (without / manifest.graphs[REFINE_UNROLLED].file).unlink()
+    write_manifest(without, manifest.model_copy(update={"graphs": {k: v for k, v in manifest.graphs.items()
+                                                                   if k != REFINE_UNROLLED}}))
+    fused = Localizer.from_bundle(tiny_bundle, threads=1)
+    singles = [Localizer(tiny_bundle, manifest, threads=1, use_unrolled=False), Localizer.from_bundle(without, threads=1)]
+    assert REFINE_UNROLLED in fused._sessions and all(REFINE_UNROLLED not in s._sessions for s in singles)
+    images = [rng.integers(0, 256, size=(64, 80, 3), dtype=np.uint8) for _ in range(2)]
+    for iterations in range(1, manifest.max_iterations + 1):
+        got = fused.localize_batch(images, iterations, trace=True)
+        for single in singles:
+            for a, b in zip(got, single.localize_batch(images, iterations, trace=True)):
+                assert len(a.trace) == len(b.trace) == len(a.timings.refine_ms) == iterations
+                for step_a, step_b in zip(a.trace, b.trace):
+                    np.testing.assert_allclose(_vector(step_a.pose), _vector(step_b.pose), rtol=1e-3, atol=1e-5)
+                    np.testing.assert_allclose(_vector(step_a.rel_pose), _vector(step_b.rel_pose), rtol=1e-3,
+                                               atol=1e-5)
+                assert a.pose == a.trace[-1].pose
+                assert a.last_step_m == pytest.approx(b.last_step_m, abs=1e-4)
+                assert a.last_step_deg == pytest.approx(b.last_step_deg, abs=1e-2)
+    # Two iterations are one refine_unrolled call: its two steps share the call's time.
+    timings = fused.localize(images[0], 2).timings.refine_ms
+    assert timings[0] == timings[1] > 0
+
+
 def test_rejects_manifest_that_disagrees_with_the_graph(tiny_bundle, tmp_path):
     bundle = tmp_path / "bundle"
     shutil.copytree(tiny_bundle, bundle)
