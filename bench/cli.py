@@ -38,6 +38,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="timed runs per in-process case (default 100, --quick 20)")
     bench.add_argument("--duration", type=positive_float, default=None,
                        help="seconds per HTTP concurrency level (default 10, --quick 2)")
+    bench.add_argument("--soak", type=positive_float, default=None,
+                       help="seconds of the soak at the highest concurrency, for RSS growth (default 120, --quick 5)")
     bench.add_argument("--max-requests", type=integer_at_least(1), default=None,
                        help="requests per HTTP concurrency level at most (default 3000, --quick 300)")
     bench.add_argument("--threads", type=integer_at_least(1), default=None,
@@ -56,7 +58,8 @@ def _bench(args: argparse.Namespace) -> int:
     from service.settings import DEFAULT_BUNDLE_DIR
 
     overrides = {k: v for k, v in (("repeats", args.repeats), ("duration_s", args.duration),
-                                   ("max_requests", args.max_requests), ("threads", args.threads)) if v is not None}
+                                   ("max_requests", args.max_requests), ("threads", args.threads),
+                                   ("soak_s", args.soak)) if v is not None}
     config = BenchConfig.quick(**overrides) if args.quick else BenchConfig(**overrides)
     out = main(config, args.bundle or DEFAULT_BUNDLE_DIR, args.out, run_dir=args.run_dir,
                int8_bundle_dir=args.int8_bundle, fp32_bundle_dir=args.fp32_bundle)

@@ -5,13 +5,16 @@
 - ``RssSampler``: the server's resident memory (its process and any children, psutil) every
   `interval_s` in a background thread, with named phases for the plot.
 - ``paired_overhead``: HTTP at concurrency 1 against the in-process pipeline, alternating one
-  request and one run, so that drifting background load cancels out of their difference.
+  request and one run, so that drifting background load cancels out of their difference; once per
+  upload format (``Upload``: the PNG sample and its JPEG copy).
 - ``run_level``: a closed-loop load generator on one ``httpx.AsyncClient``: `concurrency` workers
   each POST the image to ``/v1/localize`` and send the next request when the answer arrives, until
   `duration_s` has passed or `max_requests` were sent, whichever comes first. A 503 (the service's
   inference gate is full) is counted apart from other errors and its worker pauses `pause_after_503_s`
   before retrying, so rejected requests do not spin the shared cores. Latency is measured from
   sending to the whole answer received, on 200 answers only.
+- ``load_test``: all of it against one server, then a soak: the highest concurrency for
+  `soak_s` seconds, whose RSS samples tell whether the service's memory grows under steady load.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 import httpx
+import numpy as np
 import psutil
 from tqdm import tqdm
 
@@ -350,6 +354,17 @@ def paired_overhead(base_url: str, body: bytes, content_type: str, iterations: i
 
 
 @dataclass(frozen=True)
+class Upload:
+    """One image body for the paired overhead, and the in-process run on the same image decoded."""
+
+    name: str
+    body: bytes
+    media_type: str
+    in_process_ms: Callable[[], float]
+    """Runs the benchmark process's pipeline once on the decoded image; returns its total ms."""
+
+
+@dataclass(frozen=True)
 class LoadTest:
     server: ServerSettings
     startup_s: float
@@ -362,19 +377,21 @@ class LoadTest:
     """The server's own lifetime high-water mark (getrusage, in its answers), start-up included."""
     peak_rss_bytes: int
     """The larger of the two."""
-    paired: PairedOverhead
+    paired: dict[str, PairedOverhead]
+    """By upload name (Upload.name)."""
     levels: list[LevelResult]
+    soak: LevelResult
+    """The highest concurrency held for soak_s seconds, after the levels."""
     rss_samples: list[tuple[float, int]]
     phases: list[tuple[str, float, float]]
 
 
 def load_test(server: ServerSettings, body: bytes, content_type: str, iterations: int, concurrencies: list[int],
-              duration_s: float, max_requests: int, work_dir: Path, in_process_ms: Callable[[], float],
-              paired_repeats: int, rss_interval_s: float = 0.05, idle_s: float = 1.0,
+              duration_s: float, max_requests: int, work_dir: Path, uploads: list[Upload],
+              paired_repeats: int, soak_s: float, rss_interval_s: float = 0.05, idle_s: float = 1.0,
               progress: bool = True) -> LoadTest:
-    """Start the server; sample its RSS while idle for `idle_s`; measure the paired overhead
-    (`in_process_ms` runs the benchmark process's pipeline once and returns its total ms); then run
-    every concurrency level in turn."""
+    """Start the server; sample its RSS while idle for `idle_s`; measure the paired overhead of each
+    upload; run every concurrency level in turn with `body`; then the soak (module docstring)."""
     quiet = logging.getLogger("httpx")  # logs every request at INFO
     level_before = quiet.level
     quiet.setLevel(logging.WARNING)
@@ -383,18 +400,35 @@ def load_test(server: ServerSettings, body: bytes, content_type: str, iterations
             ready_rss = process_rss_bytes(psutil.Process(proc.pid))
             with rss.phase("idle"):
                 time.sleep(idle_s)
-            with rss.phase("paired"):
-                paired = paired_overhead(proc.base_url, body, content_type, iterations, in_process_ms,
-                                         paired_repeats, warmup=max(1, paired_repeats // 10), progress=progress)
+            paired = {}
+            for upload in uploads:
+                with rss.phase(f"paired {upload.name}"):
+                    paired[upload.name] = paired_overhead(
+                        proc.base_url, upload.body, upload.media_type, iterations, upload.in_process_ms,
+                        paired_repeats, warmup=max(1, paired_repeats // 10), progress=progress)
             levels = []
             for concurrency in concurrencies:
                 with rss.phase(f"c={concurrency}"):
                     levels.append(asyncio.run(run_level(proc.base_url, body, content_type, iterations, concurrency,
                                                         duration_s, max_requests, progress=progress)))
+            with rss.phase("soak"):
+                soak = asyncio.run(run_level(proc.base_url, body, content_type, iterations, max(concurrencies),
+                                             soak_s, max(1, int(soak_s * 1000)), progress=progress))
             startup_s = proc.startup_s
     finally:
         quiet.setLevel(level_before)
-    reported = max((lv.server_peak_rss_bytes for lv in levels if lv.server_peak_rss_bytes is not None), default=None)
+    reported = max((lv.server_peak_rss_bytes for lv in [*levels, soak] if lv.server_peak_rss_bytes is not None),
+                   default=None)
     sampled = rss.peak_bytes()
     return LoadTest(server, startup_s, ready_rss, sampled, reported, max(sampled, reported or 0), paired, levels,
-                    rss.samples, rss.phases)
+                    soak, rss.samples, rss.phases)
+
+
+def rss_growth_bytes(samples: list[tuple[float, int]], start_s: float, end_s: float, part: float = 0.2) -> int:
+    """How much RSS rose over [start_s, end_s]: median of the last `part` of its samples minus the
+    median of the first `part` (medians, so a single spike does not count as growth)."""
+    inside = [rss for t, rss in samples if start_s <= t <= end_s]
+    if len(inside) < 2:
+        raise ValueError(f"only {len(inside)} RSS samples between {start_s:.1f} s and {end_s:.1f} s")
+    k = max(1, int(len(inside) * part))
+    return int(np.median(inside[-k:]) - np.median(inside[:k]))

@@ -25,6 +25,7 @@ writes bench.json, bench.md and the plots. Nothing is typed in: every number com
 from __future__ import annotations
 
 import importlib.util
+import io
 import logging
 import tempfile
 import time
@@ -37,6 +38,7 @@ import numpy as np
 import psutil
 from PIL import Image
 
+from bench.http_load import rss_growth_bytes
 from bench.machine import describe_machine, load_average
 from bench.sessions import GraphSessions, localizer_timings
 from bench.timing import Bench, time_interleaved
@@ -57,6 +59,10 @@ PAPER = {
     "source": "Shavit & Keller, ICCVW 2025, 'Runtime and Memory Requirements': each iteration about 37 ms, "
               "comparable to an APR run (the image is encoded again); the PAE-based RPR model is 86 MB",
 }
+JPEG_QUALITY = 90
+"""Quality of the JPEG copy of the sample image for the JPEG upload's HTTP overhead."""
+TARGET_ITERATIONS = 3
+"""The iteration count the per-iteration and end-to-end targets are judged at (bench.targets)."""
 MEDIA_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".webp": "image/webp"}
 
 
@@ -65,8 +71,8 @@ class BenchConfig:
     """How much to measure. ``BenchConfig.quick()`` is the same benchmark with small counts."""
 
     iterations: tuple[int, ...] = (0, 1, 3, 5)
-    """Refinement iteration counts of the in-process cases (0 and the bundle's default are added,
-    counts above the bundle's maximum dropped)."""
+    """Refinement iteration counts of the in-process cases (0, the bundle's default and
+    TARGET_ITERATIONS are added, counts above the bundle's maximum dropped)."""
     repeats: int = 100
     """Timed rounds of the in-process cases (each round runs every case once, bench.timing), and
     paired HTTP/in-process requests; batch cases use max(3, repeats // 4) rounds."""
@@ -82,12 +88,15 @@ class BenchConfig:
     threads: int | None = None
     """onnxruntime intra-op threads; None = the service default for one worker. Eager torch is also
     measured with 1 thread and compared at its faster count."""
+    soak_s: float = 120.0
+    """Wall time of the soak at the highest concurrency, after the levels (RSS growth)."""
     rss_interval_s: float = 0.05
     progress: bool = True
 
     @classmethod
     def quick(cls, **overrides: Any) -> BenchConfig:
-        return replace(cls(repeats=20, warmup=2, eager_repeats=5, duration_s=2.0, max_requests=300), **overrides)
+        return replace(cls(repeats=20, warmup=2, eager_repeats=5, duration_s=2.0, max_requests=300, soak_s=5.0),
+                       **overrides)
 
 
 def _utc_now() -> str:
@@ -130,14 +139,28 @@ def _pose_vector(pose: Pose) -> np.ndarray:
 
 def _in_process(localizer: Localizer, sessions: GraphSessions, image: Image.Image, iterations: list[int],
                 config: BenchConfig) -> dict[str, Any]:
+    """The service's Localizer and the naive pipeline at each iteration count; with a refine_unrolled
+    graph, also the Localizer running every step through refine_step ("single_steps") at the counts
+    the fused graph serves, all interleaved."""
     benches = [Bench("encode_once", n, lambda n=n: localizer_timings(localizer, image, n)) for n in iterations]
     benches += [Bench("naive", n, lambda n=n: sessions.naive(image, n)[1]) for n in iterations]
+    unrolled = localizer.manifest.unrolled_iterations
+    single = None
+    if unrolled is not None:
+        single = Localizer(localizer.bundle_dir, localizer.manifest, localizer.threads, use_unrolled=False)
+        benches += [Bench("single_steps", n, lambda n=n: localizer_timings(single, image, n))
+                    for n in iterations if n >= unrolled]
     cases = time_interleaved(benches, repeats=config.repeats, warmup=config.warmup, desc="in-process",
                              progress=config.progress)
     deepest = max(iterations)
     return {
+        "unrolled_iterations": unrolled,
         "encode_once": [asdict(c) for c in cases if c.pipeline == "encode_once"],
         "naive": [asdict(c) for c in cases if c.pipeline == "naive"],
+        "single_steps": [asdict(c) for c in cases if c.pipeline == "single_steps"],
+        "single_steps_vs_encode_once_max_abs": None if single is None else _max_abs(
+            _pose_vector(localizer.localize(image, deepest).pose),
+            _pose_vector(single.localize(image, deepest).pose)),
         "naive_vs_encode_once_max_abs": _max_abs(_pose_vector(localizer.localize(image, deepest).pose),
                                                  sessions.naive(image, deepest)[0]),
         "parity_iterations": deepest,
@@ -157,23 +180,38 @@ def _batches(sessions: GraphSessions, images: list[Image.Image], manifest: Bundl
     return [asdict(c) for c in cases]
 
 
+def jpeg_copy(image: Image.Image, quality: int = JPEG_QUALITY) -> bytes:
+    """`image` encoded as a baseline JPEG (what a camera or a browser uploads), in memory."""
+    buffer = io.BytesIO()
+    image.save(buffer, format="JPEG", quality=quality)
+    return buffer.getvalue()
+
+
 def _http(bundle_dir: Path, image_file: Path, localizer: Localizer, image: Image.Image, threads: int,
           iterations: int, config: BenchConfig, work_dir: Path) -> dict[str, Any]:
-    from bench.http_load import ServerSettings, load_test
+    from bench.http_load import ServerSettings, Upload, load_test
 
     defaults = Settings.model_fields
     server = ServerSettings(bundle_dir=bundle_dir, threads=threads, workers=1,
                             inference_concurrency=defaults["inference_concurrency"].default,
                             max_queued=defaults["max_queued"].default, warmup_runs=defaults["warmup_runs"].default)
     media_type = MEDIA_TYPES.get(image_file.suffix.lower(), "application/octet-stream")
-    result = load_test(server, image_file.read_bytes(), media_type, iterations, list(config.concurrencies),
-                       config.duration_s, config.max_requests, work_dir,
-                       in_process_ms=lambda: localizer.localize(image, iterations).timings.total_ms,
-                       paired_repeats=config.repeats, rss_interval_s=config.rss_interval_s, progress=config.progress)
+    jpeg = jpeg_copy(image)
+    with Image.open(io.BytesIO(jpeg)) as decoded:
+        jpeg_image = decoded.convert("RGB")
+    uploads = [Upload(image_file.suffix.lower().lstrip("."), image_file.read_bytes(), media_type,
+                      lambda: localizer.localize(image, iterations).timings.total_ms),
+               Upload("jpeg", jpeg, "image/jpeg", lambda: localizer.localize(jpeg_image, iterations).timings.total_ms)]
+    result = load_test(server, uploads[0].body, media_type, iterations, list(config.concurrencies),
+                       config.duration_s, config.max_requests, work_dir, uploads, paired_repeats=config.repeats,
+                       soak_s=config.soak_s, rss_interval_s=config.rss_interval_s, progress=config.progress)
     out = asdict(result)
     out["server"]["bundle_dir"] = str(bundle_dir)
     out["iterations"] = iterations
     out["image"] = {"file": image_file.name, "bytes": image_file.stat().st_size, "media_type": media_type}
+    out["uploads"] = {u.name: {"bytes": len(u.body), "media_type": u.media_type, "size": list(image.size)}
+                      for u in uploads}
+    out["uploads"]["jpeg"]["quality"] = JPEG_QUALITY
     return out
 
 
@@ -327,24 +365,31 @@ def _find(cases: list[dict[str, Any]], iterations: int) -> dict[str, Any]:
 def derive(results: dict[str, Any]) -> dict[str, Any]:
     """The ratios and differences the targets and the report quote, from the measured sections."""
     once, naive = results["in_process"]["encode_once"], results["in_process"]["naive"]
-    deepest = max(c["iterations"] for c in once)
+    single = results["in_process"]["single_steps"]
+    counts = [c["iterations"] for c in once]
+    judged = TARGET_ITERATIONS if TARGET_ITERATIONS in counts else max(counts)
     d: dict[str, Any] = {}
     for name, cases in (("encode_once", once), ("naive", naive)):
-        case = _find(cases, deepest)
+        case = _find(cases, judged)
         apr_p50 = case["stages"]["apr"]["p50_ms"]
         d[f"{name}_iteration_vs_apr"] = [s["p50_ms"] / apr_p50 for s in case["per_iteration"].get("iteration", [])]
         d[f"{name}_iteration_p50_ms"] = [s["p50_ms"] for s in case["per_iteration"].get("iteration", [])]
         d[f"{name}_apr_p50_ms"] = apr_p50
         d[f"{name}_total_vs_apr_only"] = {str(c["iterations"]): c["stages"]["total"]["p50_ms"]
                                           / _find(cases, 0)["stages"]["total"]["p50_ms"] for c in cases}
-    d["iteration_cases"] = deepest
+    d["iteration_cases"] = judged
+    zero = _find(once, 0)["stages"]["total"]["p50_ms"]
+    d["single_steps_total_vs_apr_only"] = {str(c["iterations"]): c["stages"]["total"]["p50_ms"] / zero for c in single}
+    d["single_steps_vs_encode_once_refine"] = {
+        str(c["iterations"]): c["stages"]["refine_step_sum"]["p50_ms"]
+        / _find(once, c["iterations"])["stages"]["refine_step_sum"]["p50_ms"] for c in single}
     d["naive_vs_encode_once_total"] = {str(c["iterations"]): _find(naive, c["iterations"])["stages"]["total"]["p50_ms"]
                                        / c["stages"]["total"]["p50_ms"] for c in once}
     http = results["http"]
-    paired = http["paired"]
-    d["http_p50_ms"] = paired["http"]["p50_ms"]
-    d["in_process_p50_ms"] = paired["in_process"]["p50_ms"]
-    d["http_overhead_p50_ms"] = paired["overhead_p50_ms"]
+    d["http_overhead_p50_ms"] = {name: p["overhead_p50_ms"] for name, p in http["paired"].items()}
+    d["decode_p50_ms"] = {name: p["decode"]["p50_ms"] for name, p in http["paired"].items()}
+    soak = next(phase for phase in http["phases"] if phase[0] == "soak")
+    d["soak_rss_growth_bytes"] = rss_growth_bytes(http["rss_samples"], soak[1], soak[2])
     d["service_peak_rss_bytes"] = http["peak_rss_bytes"]
     d["service_ready_rss_bytes"] = http["ready_rss_bytes"]
     eager = results["eager"]
@@ -391,7 +436,7 @@ def main(config: BenchConfig, bundle_dir: str | Path, out_dir: str | Path, run_d
     machine = describe_machine()
     manifest = load_manifest(bundle_dir, verify=True)
     threads = config.threads or Settings.model_construct(threads=None, workers=1).intra_op_threads()
-    iterations = sorted(k for k in set(config.iterations) | {0, manifest.default_iterations}
+    iterations = sorted(k for k in set(config.iterations) | {0, manifest.default_iterations, TARGET_ITERATIONS}
                         if k <= manifest.max_iterations)
     samples = _sample_images(bundle_dir, manifest)
     image_file, image = samples[0]

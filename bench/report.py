@@ -83,7 +83,8 @@ def _targets(results: Results) -> list[str]:
 def _in_process(results: Results) -> list[str]:
     ip, d = results["in_process"], results["derived"]
     rows = []
-    for name, label in (("encode_once", "encode once (service)"), ("naive", "naive (re-encode)")):
+    for name, label in (("encode_once", "encode once (service)"), ("single_steps", "encode once, refine_step only"),
+                        ("naive", "naive (re-encode)")):
         for case in ip[name]:
             encode = _p(case, "reencode_sum") if name == "naive" else _p(case, "image_encode")
             rows.append([label, str(case["iterations"]), _f(_p(case, "preprocess")), _f(_p(case, "apr")),
@@ -93,7 +94,10 @@ def _in_process(results: Results) -> list[str]:
     lines = ["## In-process pipeline (onnxruntime, batch 1)", "",
              f"Image `{results['config']['image']}`; ms, p50 per stage unless stated. 'encode' is the image "
              "encoder of a 'paper' bundle (once) or, in the naive pipeline, the re-encoding before every "
-             "iteration (sum); 'refine' is the sum of the refine_step runs.", "",
+             "iteration (sum); 'refine' is the time of all refinement steps"
+             + (f" (the service runs {ip['unrolled_iterations']} steps per call of refine_unrolled while that many "
+                "remain; 'refine_step only' is the same Localizer with one refine_step call per step)"
+                if ip["unrolled_iterations"] else "") + ".", "",
              *_table(["pipeline", "iterations", "preprocess", "APR", "encode", "refine", "total p50", "total p90",
                       "total p99", "runs/s"], rows)]
     stage_rows = []
@@ -117,7 +121,9 @@ def _in_process(results: Results) -> list[str]:
               + ", ".join(f"{k} it {_f(v)}x" for k, v in d["encode_once_total_vs_apr_only"].items())
               + "; naive " + ", ".join(f"{k} it {_f(v)}x" for k, v in d["naive_total_vs_apr_only"].items()) + ".", "",
               f"Both pipelines give the same pose: max |Δ| over the 7 pose values after {ip['parity_iterations']} "
-              f"iterations {ip['naive_vs_encode_once_max_abs']:.2e}.", ""]
+              f"iterations {ip['naive_vs_encode_once_max_abs']:.2e}"
+              + ("" if ip["single_steps_vs_encode_once_max_abs"] is None else
+                 f"; fused against one call per step {ip['single_steps_vs_encode_once_max_abs']:.2e}") + ".", ""]
     return lines
 
 
@@ -148,7 +154,7 @@ def _batch(results: Results) -> list[str]:
 
 def _http(results: Results) -> list[str]:
     h, d = results["http"], results["derived"]
-    s, paired = h["server"], h["paired"]
+    s = h["server"]
     rows = []
     for lv in h["levels"]:
         lat = lv["latency"] or {}
@@ -167,17 +173,25 @@ def _http(results: Results) -> list[str]:
                      "server p50 ms", "outside pipeline p50 ms"], rows),
             "'server' is the answer's own timing (decode through the last iteration); 'outside pipeline' is client "
             "latency minus it, which above one client includes the wait for the inference slot.", "",
-            f"HTTP overhead, measured apart: {paired['repeats']} pairs of one request (synchronous client, "
-            "concurrency 1) and one run of the benchmark process's own Localizer on the same image, alternating, so "
-            "drifting background load falls on both.", "",
-            *_table(["", "p50 ms", "p90 ms", "p99 ms"], [
-                [label, _f(paired[key]["p50_ms"]), _f(paired[key]["p90_ms"]), _f(paired[key]["p99_ms"])]
+            f"HTTP overhead, measured apart: {h['paired'][next(iter(h['paired']))]['repeats']} pairs of one request "
+            "(synchronous client, concurrency 1) and one run of the benchmark process's own Localizer on the same "
+            "image decoded, alternating, so drifting background load falls on both; per upload: "
+            + ", ".join(f"{name} {u['bytes']} bytes {u['size'][0]}x{u['size'][1]}" for name, u in h["uploads"].items())
+            + f" (the JPEG is the PNG sample re-encoded at quality {h['uploads']['jpeg']['quality']}).", "",
+            *_table(["", *(f"{name} p50 ms" for name in h["paired"]), *(f"{name} p90 ms" for name in h["paired"])], [
+                [label, *(_f(p[key]["p50_ms"]) for p in h["paired"].values()),
+                 *(_f(p[key]["p90_ms"]) for p in h["paired"].values())]
                 for key, label in (("http", "HTTP, client side"), ("in_process", "in process (Localizer total)"),
                                    ("server_total", "server's own timing (with decode)"), ("decode", "decode"),
                                    ("outside_pipeline", "outside the pipeline (client − server)"),
                                    ("healthz", "GET /healthz round trip (HTTP floor)"))]),
-            f"HTTP overhead: p50 {_f(d['http_p50_ms'])} ms − in-process p50 {_f(d['in_process_p50_ms'])} ms = "
-            f"**{_f(d['http_overhead_p50_ms'])} ms**.", ""]
+            "HTTP overhead (HTTP p50 − in-process p50): "
+            + ", ".join(f"{name} **{_f(v)} ms** (of which decoding {_f(d['decode_p50_ms'][name])} ms)"
+                        for name, v in d["http_overhead_p50_ms"].items()) + ".", "",
+            f"Soak: concurrency {h['soak']['concurrency']} for {_f(h['soak']['elapsed_s'], 0)} s, {h['soak']['ok']} "
+            f"answers ({_f(h['soak']['throughput_per_s'], 1)}/s), {h['soak']['overloaded_503']} 503s, p50 "
+            f"{_f((h['soak']['latency'] or {}).get('p50_ms'))} ms; RSS growth over it "
+            f"{_f(d['soak_rss_growth_bytes'] / 1e6)} MB.", ""]
 
 
 def _memory(results: Results) -> list[str]:

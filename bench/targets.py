@@ -65,7 +65,22 @@ def _explain_iteration(results: Results) -> str:
                     f"{sorted(per_step[1:])[len(per_step[1:]) // 2]:.2f} ms, median of the others): it runs right "
                     "after the APR, with the refine session's threads asleep (spinning is off) and its weights "
                     "out of the caches.")
-    if "refine_step" in case["stages"]:
+    unrolled = results["in_process"].get("unrolled_iterations")
+    single = next((c for c in results["in_process"].get("single_steps", []) if c["iterations"] == n), None)
+    one = _case(results, "encode_once", 1)
+    if unrolled is not None and n >= unrolled and single is not None:
+        fused_ms = case["stages"]["refine_step_sum"]["p50_ms"]
+        text.append(f"The bundle's refine_unrolled graph runs {unrolled} steps per call (each step is "
+                    f"counted as 1/{unrolled} of the call): the {n} steps take {fused_ms:.2f} ms, against "
+                    f"{single['stages']['refine_step_sum']['p50_ms']:.2f} ms through refine_step one call per step.")
+        if one is not None and "refine_step" in one["stages"] and unrolled == n:
+            one_ms = one["stages"]["refine_step"]["p50_ms"]
+            marginal = (fused_ms - one_ms) / (n - 1)
+            text.append(f"A step inside the fused call adds about {marginal:.2f} ms ((fused - one refine_step "
+                        f"{one_ms:.2f} ms) / {n - 1}): that arithmetic and per-kernel dispatch (a few hundred small "
+                        f"kernels a step on 6 tokens) alone is {marginal / apr:.3f}x the APR, so fusing cannot bring "
+                        f"an iteration to the target; only fewer or cheaper kernels per step can.")
+    elif "refine_step" in case["stages"]:
         sizes = bundle["graph_bytes"]
         text.append(f"One refine_step run is {case['stages']['refine_step']['p50_ms']:.2f} ms; refine_step.onnx holds "
                     f"{_mb(sizes['refine_step']):.1f} MB of weights against apr.onnx {_mb(sizes['apr']):.1f} MB.")
@@ -94,10 +109,13 @@ def _explain_e2e(results: Results) -> str:
         return "no 3-iteration case was measured"
     t0, t3 = c0["stages"]["total"]["p50_ms"], c3["stages"]["total"]["p50_ms"]
     parts = [f"p50 end to end (preprocess through the last iteration): APR only {t0:.2f} ms, APR + 3 iterations "
-             f"{t3:.2f} ms; the 3 refine_step runs add {c3['stages']['refine_step_sum']['p50_ms']:.2f} ms "
+             f"{t3:.2f} ms; the 3 refinement steps add {c3['stages']['refine_step_sum']['p50_ms']:.2f} ms "
              "(p50 of their sum)"]
     if "image_encode" in c3["stages"]:
         parts.append(f"and the image encoder {c3['stages']['image_encode']['p50_ms']:.2f} ms")
+    single = results["derived"]["single_steps_total_vs_apr_only"].get("3")
+    if single is not None:
+        parts.append(f"(one refine_step call per step instead of the fused graph: {single:.2f}x)")
     naive = results["derived"]["naive_total_vs_apr_only"].get("3")
     if naive is not None:
         parts.append(f"(naive pipeline: {naive:.2f}x)")
@@ -128,6 +146,15 @@ def _explain_eager(results: Results) -> str:
             f"naive flow and {d['eager_naive_vs_ort_encode_once_total']:.2f}x the service pipeline")
     if "eager_vs_served_total" in d:
         text += f"; the served int8 bundle is {d['eager_vs_served_total']:.2f}x faster than eager float32 torch"
+    text += (f". Accuracy cost: float32 onnxruntime is eager torch's pipeline (largest pose difference "
+             f"{eager['parity_max_abs']['encode_once']:.1e})")
+    int8 = results["int8"]
+    if int8["status"] == "measured":
+        deviation = int8["deviation_from_fp32"]
+        text += (f"; int8 moves the pose from the float32 one by a median "
+                 f"{sorted(x['position_m'] for x in deviation)[len(deviation) // 2] * 100:.1f} cm / "
+                 f"{sorted(x['orientation_deg'] for x in deviation)[len(deviation) // 2]:.2f} deg over the "
+                 f"{len(deviation)} samples (test-split figures of both: the bundle manifests' metrics)")
     torch_case = next(c for c in eager["cases"] if c["iterations"] == n)
     if "apr" in d["eager_vs_ort_stage"] and "refine_step" in d["eager_vs_ort_stage"]:
         share = torch_case["stages"]["apr"]["p50_ms"] / torch_case["stages"]["total"]["p50_ms"]
@@ -138,24 +165,45 @@ def _explain_eager(results: Results) -> str:
     return text + "."
 
 
-def _http_overhead(results: Results) -> float | None:
-    return results["derived"].get("http_overhead_p50_ms")
+def _http_overhead(upload: str) -> Callable[[Results], float | None]:
+    return lambda results: results["derived"]["http_overhead_p50_ms"].get(upload)
 
 
-def _explain_http(results: Results) -> str:
-    paired, h = results["http"]["paired"], results["http"]
-    p50 = {key: paired[key]["p50_ms"] for key in ("http", "in_process", "server_total", "decode", "outside_pipeline",
-                                                  "healthz")}
-    return (f"{paired['repeats']} pairs, alternating one request (concurrency 1) and one in-process run: client p50 "
-            f"{p50['http']:.2f} ms against the in-process pipeline's {p50['in_process']:.2f} ms "
-            f"({h['iterations']} iterations). In p50s the difference is about: decoding the "
-            f"{h['image']['bytes'] / 1e3:.0f} kB {h['image']['media_type']} upload, {p50['decode']:.2f} ms (the "
-            f"in-process run starts from a decoded image); the server's pipeline against the benchmark process's, "
-            f"{p50['server_total'] - p50['decode'] - p50['in_process']:+.2f} ms; and {p50['outside_pipeline']:.2f} ms "
-            f"outside the pipeline: loopback TCP, uvicorn and FastAPI routing, reading the body, the worker-thread "
-            f"hand-off and the JSON answer, with the client on the same cores. A bare GET /healthz round trip (no "
-            f"body, no worker thread) takes {p50['healthz']:.2f} ms p50 here: the floor of this HTTP stack and "
-            f"client on this machine.")
+def _explain_http(upload: str) -> Callable[[Results], str]:
+    def explain(results: Results) -> str:
+        h = results["http"]
+        if upload not in h["paired"]:
+            return f"no {upload} upload was measured"
+        paired, info = h["paired"][upload], h["uploads"][upload]
+        p50 = {key: paired[key]["p50_ms"] for key in ("http", "in_process", "server_total", "decode",
+                                                      "outside_pipeline", "healthz")}
+        return (f"{paired['repeats']} pairs, alternating one request (concurrency 1) and one in-process run from the "
+                f"same image decoded: client p50 {p50['http']:.2f} ms against the in-process pipeline's "
+                f"{p50['in_process']:.2f} ms ({h['iterations']} iterations). In p50s the difference is about: "
+                f"decoding the {info['bytes'] / 1e3:.0f} kB {info['size'][0]}x{info['size'][1]} {info['media_type']} "
+                f"upload, {p50['decode']:.2f} ms; the server's pipeline against the benchmark process's, "
+                f"{p50['server_total'] - p50['decode'] - p50['in_process']:+.2f} ms; and {p50['outside_pipeline']:.2f} "
+                f"ms outside the pipeline: loopback TCP, uvicorn and FastAPI routing, reading the body, the "
+                f"worker-thread hand-off and the JSON answer, with the client on the same cores. A bare GET /healthz "
+                f"round trip (no body, no worker thread) takes {p50['healthz']:.2f} ms p50 here: the floor of this "
+                f"HTTP stack and client on this machine.")
+
+    return explain
+
+
+def _rss_growth_mb(results: Results) -> float | None:
+    growth = results["derived"].get("soak_rss_growth_bytes")
+    return None if growth is None else _mb(growth)
+
+
+def _explain_rss_growth(results: Results) -> str:
+    soak = results["http"]["soak"]
+    start, end = next((p[1], p[2]) for p in results["http"]["phases"] if p[0] == "soak")
+    inside = [rss for t, rss in results["http"]["rss_samples"] if start <= t <= end]
+    return (f"{soak['elapsed_s']:.0f} s at concurrency {soak['concurrency']} after the other levels: {soak['ok']} "
+            f"answers ({soak['throughput_per_s']:.1f}/s), {soak['overloaded_503']} 503s; RSS sampled "
+            f"{len(inside)} times, {_mb(min(inside)):.0f}-{_mb(max(inside)):.0f} MB. Growth = median of the last "
+            f"fifth of the samples minus median of the first fifth.")
 
 
 def _rss_mb(results: Results) -> float | None:
@@ -178,16 +226,20 @@ def _explain_rss(results: Results) -> str:
 
 
 TARGETS = (
-    Target("iteration_vs_apr", "every refinement iteration costs at most 5 % of the APR stage's median", 0.05,
-           "x APR p50", "lower", _iteration_ratio, _explain_iteration),
-    Target("apr3_vs_apr", "APR + 3 iterations at most 1.3x APR alone, end to end (p50)", 1.3, "x", "lower",
+    Target("iteration_vs_apr", "every refinement iteration costs at most 3 % of the APR stage's median "
+           "(with 3 iterations)", 0.03, "x APR p50", "lower", _iteration_ratio, _explain_iteration),
+    Target("apr3_vs_apr", "APR + 3 iterations at most 1.15x APR alone, end to end (p50)", 1.15, "x", "lower",
            _e2e_ratio, _explain_e2e),
-    Target("ort_vs_eager", "onnxruntime at least 2x faster than eager PyTorch on the same pipeline (p50)", 2.0,
-           "x", "higher", _eager_ratio, _explain_eager),
-    Target("http_overhead", "HTTP overhead at most 2 ms at p50 (HTTP p50 minus in-process p50, concurrency 1)", 2.0,
-           "ms", "lower", _http_overhead, _explain_http),
+    Target("ort_vs_eager", "onnxruntime at least 2x faster than eager PyTorch on the same float32 pipeline (p50)",
+           2.0, "x", "higher", _eager_ratio, _explain_eager),
+    Target("http_overhead_png", "HTTP overhead at most 2 ms at p50 for a PNG (HTTP p50 minus in-process p50 from "
+           "the same decoded image, concurrency 1)", 2.0, "ms", "lower", _http_overhead("png"), _explain_http("png")),
+    Target("http_overhead_jpeg", "HTTP overhead at most 2 ms at p50 for a 320x240 JPEG (same measure)", 2.0, "ms",
+           "lower", _http_overhead("jpeg"), _explain_http("jpeg")),
     Target("service_rss", "service RSS at most 400 MB (peak under load)", 400.0, "MB", "lower", _rss_mb,
            _explain_rss),
+    Target("service_rss_growth", "no RSS growth over the soak at concurrency 8 (at most 5 MB, allocator noise)", 5.0,
+           "MB", "lower", _rss_growth_mb, _explain_rss_growth),
 )
 
 

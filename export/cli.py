@@ -29,8 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     export.add_argument("--max-iterations", type=integer_at_least(1), default=10,
                         help="most refinement iterations a request may ask for")
     export.add_argument("--unroll", type=integer_at_least(2), default=3,
-                        help="refine steps of refine_unrolled.onnx, the graph that runs them in one call "
-                             "(a request for a multiple of N uses it; other counts run refine_step)")
+                        help="refine steps of refine_unrolled.onnx, the graph that runs them in one call (the "
+                             "service runs N steps per call while N remain, the rest through refine_step)")
     export.add_argument("--samples-per-scene", type=integer_at_least(1), default=1,
                         help="test-split images copied into the bundle per scene")
     export.add_argument("--data", type=Path, default=None,

@@ -22,7 +22,7 @@ from larpose.errors import BundleError  # noqa: E402
 from larpose.cli import main as cli_main  # noqa: E402
 
 TINY = BenchConfig(iterations=(0, 1, 3), repeats=3, warmup=1, eager_repeats=2, batch_sizes=(1, 2),
-                   concurrencies=(1, 2), duration_s=0.3, max_requests=12, progress=False)
+                   concurrencies=(1, 2), duration_s=0.3, max_requests=12, soak_s=0.5, progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +61,10 @@ def test_in_process_cases(report):
     ip = results["in_process"]
     assert [c["iterations"] for c in ip["encode_once"]] == [0, 1, 3]
     assert [c["iterations"] for c in ip["naive"]] == [0, 1, 3]
-    for case in ip["encode_once"] + ip["naive"] + results["batch"]:
+    # the bundle's refine_unrolled runs 3 steps a call; the same Localizer one refine_step call a step beside it
+    assert ip["unrolled_iterations"] == 3 and [c["iterations"] for c in ip["single_steps"]] == [3]
+    assert ip["single_steps_vs_encode_once_max_abs"] < 1e-4
+    for case in ip["encode_once"] + ip["naive"] + ip["single_steps"] + results["batch"]:
         _case_ok(case)
     assert set(ip["encode_once"][2]["stages"]) == {"preprocess", "apr", "refine_step", "refine_step_sum",
                                                    "iteration", "iteration_sum", "total"}
@@ -86,13 +89,18 @@ def test_http_section(report):
     assert first["ok"] >= 1 and first["overloaded_503"] == 0  # one client never fills the gate
     for key in ("latency", "server_total", "decode", "outside_pipeline"):
         _stats_ok(first[key])
-    paired = http["paired"]
-    assert paired["repeats"] == TINY.repeats
-    for key in ("http", "in_process", "server_total", "decode", "outside_pipeline", "healthz"):
-        _stats_ok(paired[key])
-    assert paired["overhead_p50_ms"] == pytest.approx(paired["http"]["p50_ms"] - paired["in_process"]["p50_ms"])
+    assert list(http["paired"]) == ["png", "jpeg"]
+    assert http["uploads"]["jpeg"]["media_type"] == "image/jpeg" and http["uploads"]["png"]["bytes"] > 0
+    for paired in http["paired"].values():
+        assert paired["repeats"] == TINY.repeats
+        for key in ("http", "in_process", "server_total", "decode", "outside_pipeline", "healthz"):
+            _stats_ok(paired[key])
+        assert paired["overhead_p50_ms"] == pytest.approx(paired["http"]["p50_ms"] - paired["in_process"]["p50_ms"])
     assert http["ready_rss_bytes"] > 0 and http["peak_rss_bytes"] >= http["sampled_peak_rss_bytes"]
-    assert len(http["rss_samples"]) >= 2 and [p[0] for p in http["phases"]] == ["idle", "paired", "c=1", "c=2"]
+    assert len(http["rss_samples"]) >= 2
+    assert [p[0] for p in http["phases"]] == ["idle", "paired png", "paired jpeg", "c=1", "c=2", "soak"]
+    assert http["soak"]["concurrency"] == 2 and http["soak"]["ok"] >= 1
+    assert isinstance(results["derived"]["soak_rss_growth_bytes"], int)
     assert http["server"]["threads"] == results["config"]["threads"]
 
 
@@ -172,8 +180,8 @@ def test_missing_bundle_is_one_clear_error(tmp_path, capsys):
 
 def test_cli_import_is_torch_free():
     code = ("import sys, larpose.cli; p = larpose.cli.build_parser(); "
-            "a = p.parse_args(['bench', '--quick', '--repeats', '7', '--duration', '0.5']); "
-            "assert (a.repeats, a.duration, a.quick) == (7, 0.5, True), a; "
+            "a = p.parse_args(['bench', '--quick', '--repeats', '7', '--duration', '0.5', '--soak', '3']); "
+            "assert (a.repeats, a.duration, a.quick, a.soak) == (7, 0.5, True, 3.0), a; "
             "bad = [m for m in ('torch', 'onnxruntime', 'bench.measure') if m in sys.modules]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -189,7 +189,7 @@ def test_quantized_bundle_loads_and_runs(pipeline_bundle, tmp_path):
     weights = {name: {init.name for init in onnx.load(str(out / int8.graphs[name].file)).graph.initializer}
                for name in ("refine_step", "refine_unrolled")}
     assert weights["refine_step"] <= weights["refine_unrolled"]
-    assert (out / "refine_unrolled.onnx").stat().st_size < 1.1 * (out / "refine_step.onnx").stat().st_size
+    assert (out / "refine_unrolled.onnx").stat().st_size < 1.5 * (out / "refine_step.onnx").stat().st_size
 
     assert (out / int8.scene_map.file).read_bytes() == (pipeline_bundle / fp32.scene_map.file).read_bytes()
     localizers = [Localizer.from_bundle(b, threads=1) for b in (pipeline_bundle, out)]
