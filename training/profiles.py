@@ -48,13 +48,15 @@ class APRStage:
 
     backbone: "finetune" trains the Lite0 with the rest (the reference); "frozen" keeps its ImageNet
     weights and trains on its cached maps of `feature_views` augmented versions of every training
-    frame (training.feature_cache). rot_pool: MSTransformerConfig.rot_pool."""
+    frame (training.feature_cache); "tune_last" is "frozen" except for the layers between the
+    orientation map and the position map (Lite0 stages 3-4, /16), which are trained on the cached
+    orientation maps. Frozen batch-norm statistics throughout. rot_pool: MSTransformerConfig.rot_pool."""
 
     optim: OptimConfig = OptimConfig()
     layers: int = 6  # encoder and decoder layers of both branches
     dropout: float = 0.1
     pretrained_backbone: bool = True
-    backbone: Literal["finetune", "frozen"] = "finetune"
+    backbone: Literal["finetune", "frozen", "tune_last"] = "finetune"
     feature_views: int = 4
     rot_pool: int = 1
     s_x: float = 0.0
@@ -62,8 +64,8 @@ class APRStage:
     scene_loss_weight: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.backbone not in ("finetune", "frozen"):
-            raise ValueError(f"backbone must be 'finetune' or 'frozen', got {self.backbone!r}")
+        if self.backbone not in ("finetune", "frozen", "tune_last"):
+            raise ValueError(f"backbone must be 'finetune', 'frozen' or 'tune_last', got {self.backbone!r}")
         if self.feature_views < 1 or self.rot_pool < 1:
             raise ValueError("feature_views and rot_pool must be at least 1")
 
@@ -196,9 +198,11 @@ CPU = Profile(
     # One thread: two OpenMP threads spin-wait on these oversubscribed cores (18 s a step against 2.2 s).
     # A fine-tuned backbone cost 1.49 s per step of 16 at 128 px (0.79 s of it the orientation branch over 256
     # tokens), so 4 epochs took an hour. Frozen ImageNet Lite0 maps, cached for 4 augmented views of every
-    # frame, and the orientation map pooled to 64 tokens buy about 5x the epochs in the same time.
+    # frame, and the orientation map pooled to 64 tokens buy about 5x the epochs in the same time. Training the
+    # stages past the orientation map (the position map's) on the cached maps costs ~1.5x a frozen step and
+    # measured better on the validation split: 0.492 m / 10.60 deg against 0.567 m / 10.98 deg frozen.
     apr=APRStage(optim=OptimConfig(batch_size=16, epochs=12, lr=2e-4, lr_step_epochs=9), layers=2,
-                 backbone="frozen", feature_views=4, rot_pool=2),
+                 backbone="tune_last", feature_views=4, rot_pool=2),
     pae=PAEStage(optim=OptimConfig(batch_size=64, epochs=40, lr=1e-3, lr_step_epochs=30)),
     # RPR on cached latents: 91 ms per step of 64 with one thread, 6 x 400 steps ~ 3.6 min; CamNet pairs of the
     # 7000 frames (198k pairs) ~ 1.6 min; its test pass (APR + refinement) ~ 2-4 min.
