@@ -200,8 +200,9 @@ CPU = Profile(
     # tokens), so 4 epochs took an hour. Frozen ImageNet Lite0 maps, cached for 4 augmented views of every
     # frame, and the orientation map pooled to 64 tokens buy about 5x the epochs in the same time. Training the
     # stages past the orientation map (the position map's) on the cached maps costs ~1.5x a frozen step and
-    # measured better on the validation split: 0.492 m / 10.60 deg against 0.567 m / 10.98 deg frozen.
-    apr=APRStage(optim=OptimConfig(batch_size=16, epochs=12, lr=2e-4, lr_step_epochs=9), layers=2,
+    # measured better on the validation split: 0.492 m / 10.60 deg against 0.567 m / 10.98 deg frozen (12 epochs);
+    # 24 epochs (x0.1 after 18) reached 0.444 m / 9.49 deg.
+    apr=APRStage(optim=OptimConfig(batch_size=16, epochs=24, lr=2e-4, lr_step_epochs=18), layers=2,
                  backbone="tune_last", feature_views=4, rot_pool=2),
     pae=PAEStage(optim=OptimConfig(batch_size=64, epochs=40, lr=1e-3, lr_step_epochs=30)),
     # RPR on cached latents: 91 ms per step of 64 with one thread, 6 x 400 steps ~ 3.6 min; CamNet pairs of the
