@@ -19,15 +19,11 @@ RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin larpose
 WORKDIR /app
 
 # The README's serve install path: pip install '.[serve]', then larpose serve.
-# Every package is copied because `larpose` registers each step's (torch-free) CLI module; only the
-# serve extra is installed, so the training and export steps answer "install the train extra".
+# Only the torch-free core and the service are copied: `larpose` registers the subcommands of the
+# packages it finds (larpose.cli), so this image has `larpose serve` and `larpose data` only.
 COPY pyproject.toml README.md ./
 COPY larpose ./larpose
 COPY service ./service
-COPY models ./models
-COPY training ./training
-COPY export ./export
-COPY bench ./bench
 RUN pip install '.[serve]' \
     && python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)"
 

@@ -37,6 +37,7 @@ from larpose.bundle import load_manifest, write_manifest
 from larpose.data.index import load_split
 from larpose.data.scene_list import SceneList
 from larpose.metrics import pose_errors, summarize_by_scene
+from larpose.report.markdown import megabytes
 from service.benchmarking import StageStats
 from service.pipeline import Localizer
 
@@ -152,7 +153,7 @@ def _line(label: str, figures: dict[str, Any]) -> str:
         m = summary["mean_of_medians"]
         cells.append(f"{name} {m['position_m'] * 100:.1f} cm / {m['orientation_deg']:.2f} deg")
     latency = figures["latency_ms"]["total"]
-    mb = figures["bundle"]["total_bytes"] / 1e6
+    mb = megabytes(figures["bundle"]["total_bytes"])
     return f"{label}: {'; '.join(cells)}; total p50 {latency['p50_ms']:.1f} ms (p90 {latency['p90_ms']:.1f}); {mb:.1f} MB"
 
 

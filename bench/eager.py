@@ -26,9 +26,8 @@ from export.graphs import build_graphs
 from larpose.bundle import BundleManifest
 from larpose.errors import CheckpointError
 from larpose.preprocess import preprocess_image
+from training.checkpoint import load_model
 from training.loop import torch_threads
-from training.train_apr import load_apr
-from training.train_rpr import load_rpr
 
 CHECKPOINTS = {"apr": "apr.pt", "rpr": "rpr.pt"}
 """What ``larpose train all`` writes into RUN_DIR and the pipelines need."""
@@ -39,8 +38,8 @@ class EagerPipeline:
 
     def __init__(self, run_dir: str | Path, manifest: BundleManifest):
         run_dir = Path(run_dir)
-        self.apr = load_apr(run_dir / CHECKPOINTS["apr"])
-        self.rpr = load_rpr(run_dir / CHECKPOINTS["rpr"])
+        self.apr = load_model(run_dir / CHECKPOINTS["apr"], "apr")
+        self.rpr = load_model(run_dir / CHECKPOINTS["rpr"], "pae_rpr")
         if self.apr.config.num_scenes != len(manifest.scenes):
             raise CheckpointError(run_dir / CHECKPOINTS["apr"], f"has {self.apr.config.num_scenes} scenes, the "
                                                                 f"bundle {len(manifest.scenes)}: not the same models")

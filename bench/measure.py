@@ -29,7 +29,6 @@ import logging
 import tempfile
 import time
 from dataclasses import asdict, dataclass, replace
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -42,8 +41,10 @@ from bench.sessions import GraphSessions, localizer_timings
 from bench.timing import Bench, time_interleaved
 from larpose.bundle import BundleManifest, Sample, load_manifest
 from larpose.errors import BundleError
+from larpose.provenance import utc_now
 from larpose.pose import orientation_error_deg, position_error_m
 from larpose.preprocess import preprocess_image
+from larpose.report.markdown import megabytes
 from service.pipeline import Localizer, Pose
 from service.settings import Settings
 
@@ -89,9 +90,6 @@ class BenchConfig:
     def quick(cls, **overrides: Any) -> BenchConfig:
         return replace(cls(repeats=20, warmup=2, eager_repeats=5, duration_s=2.0, max_requests=300), **overrides)
 
-
-def _utc_now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
 def _rss_bytes() -> int:
@@ -371,7 +369,7 @@ def derive(results: dict[str, Any]) -> dict[str, Any]:
         d["int8_vs_fp32_total"] = (_find(int8["cases"], n)["stages"]["total"]["p50_ms"]
                                    / _find(int8["fp32_cases"], n)["stages"]["total"]["p50_ms"])
         d["int8_vs_fp32_size"] = int8["int8_bundle"]["models_bytes"] / int8["fp32_bundle"]["models_bytes"]
-    d["models_mb"] = results["bundle"]["models_bytes"] / 1e6
+    d["models_mb"] = megabytes(results["bundle"]["models_bytes"])
     d["models_vs_paper_size"] = d["models_mb"] / results["paper"]["model_size_mb"]
     return d
 
@@ -403,7 +401,7 @@ def main(config: BenchConfig, bundle_dir: str | Path, out_dir: str | Path, run_d
             "what": "Localizer + the naive pipeline's sessions (each graph loaded twice)"}
 
     results: dict[str, Any] = {
-        "schema_version": SCHEMA_VERSION, "created_utc": _utc_now(),
+        "schema_version": SCHEMA_VERSION, "created_utc": utc_now(),
         "config": {**asdict(config), "threads": threads, "iterations": iterations, "image": image_file},
         "machine": machine, "bundle": _bundle_info(bundle_dir, manifest), "paper": PAPER, "load": load,
     }

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from larpose.fsio import atomic_write_bytes, atomic_write_json, atomic_write_text
+from larpose.report.markdown import megabytes, table
 
 
 def write_or_print_json(out: Path | None, result: Any) -> None:
@@ -35,7 +36,7 @@ def _f(value: float | None, digits: int = 2) -> str:
 
 
 def _mb(n_bytes: float | None) -> str:
-    return "–" if n_bytes is None else f"{n_bytes / 1e6:.1f}"
+    return "–" if n_bytes is None else f"{megabytes(n_bytes):.1f}"
 
 
 def _p(case: dict[str, Any], stage: str, q: str = "p50_ms") -> float | None:
@@ -44,8 +45,7 @@ def _p(case: dict[str, Any], stage: str, q: str = "p50_ms") -> float | None:
 
 
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
-    return ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|",
-            *("| " + " | ".join(row) + " |" for row in rows), ""]
+    return [*table(header, rows), ""]
 
 
 def _machine(results: Results) -> list[str]:
@@ -370,12 +370,12 @@ def _plot_rss(results: Results, path: Path) -> None:
     fig = Figure(figsize=(8, 3.4))
     ax = fig.add_subplot()
     t = [s[0] for s in h["rss_samples"]]
-    ax.plot(t, [s[1] / 1e6 for s in h["rss_samples"]], color="C0", label="RSS")
+    ax.plot(t, [megabytes(s[1]) for s in h["rss_samples"]], color="C0", label="RSS")
     for k, (label, start, end) in enumerate(h["phases"]):
         ax.axvspan(start, end, color=f"C{k % 10}", alpha=0.12)
         ax.text((start + end) / 2, 0.02, label, transform=ax.get_xaxis_transform(), ha="center", fontsize=8)
     if h["reported_peak_rss_bytes"] is not None:
-        ax.axhline(h["reported_peak_rss_bytes"] / 1e6, color="C1", linestyle=":", label="reported high-water mark")
+        ax.axhline(megabytes(h["reported_peak_rss_bytes"]), color="C1", linestyle=":", label="reported high-water mark")
     limit = next((t["limit"] for t in results["targets"] if t["id"] == "service_rss"), None)
     if limit is not None:
         ax.axhline(limit, color="C3", linestyle="--", label=f"target {limit:g} MB")

@@ -6,7 +6,7 @@
 - ``GraphSessions.batched``: a batch of preprocessed images through the graphs' dynamic batch
   dimension (scene = each image's argmax), refined `iterations` times.
 
-Sessions use the service's own options (``service.pipeline.session_options``), so the figures
+Sessions use the service's own options (``larpose.sessions``), so the figures
 compare like with like. ``localizer_timings`` turns one ``Localizer.localize`` call into the same
 per-stage milliseconds (bench.timing.RunTimings).
 """
@@ -17,13 +17,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 from PIL import Image
 
 from bench.timing import RunTimings
 from larpose.bundle import MEMORY, BundleManifest, graph_io
 from larpose.preprocess import preprocess_image
-from service.pipeline import Localizer, session_options
+from larpose.sessions import cpu_session
+from service.pipeline import Localizer
 
 
 def localizer_timings(localizer: Localizer, image: Image.Image, iterations: int) -> RunTimings:
@@ -50,12 +50,8 @@ class GraphSessions:
 
     def __init__(self, bundle_dir: str | Path, manifest: BundleManifest, threads: int):
         self.manifest = manifest
-        options = session_options(threads)
-        self._sessions = {
-            name: ort.InferenceSession(str(Path(bundle_dir) / spec.file), sess_options=options,
-                                       providers=["CPUExecutionProvider"])
-            for name, spec in manifest.graphs.items()
-        }
+        self._sessions = {name: cpu_session(Path(bundle_dir) / spec.file, threads)
+                          for name, spec in manifest.graphs.items()}
 
     def _run(self, name: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         return self._sessions[name].run(list(graph_io(self.manifest.visual_encoder)[name][1]), feeds)

@@ -12,6 +12,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from larpose.report.markdown import megabytes
+
 Results = dict[str, Any]
 
 
@@ -29,10 +31,6 @@ class Target:
 
     def met(self, measured: float) -> bool:
         return measured <= self.limit if self.better == "lower" else measured >= self.limit
-
-
-def _mb(n_bytes: float) -> float:
-    return n_bytes / 1e6
 
 
 def _case(results: Results, pipeline: str, iterations: int) -> dict[str, Any] | None:
@@ -68,7 +66,7 @@ def _explain_iteration(results: Results) -> str:
     if "refine_step" in case["stages"]:
         sizes = bundle["graph_bytes"]
         text.append(f"One refine_step run is {case['stages']['refine_step']['p50_ms']:.2f} ms; refine_step.onnx holds "
-                    f"{_mb(sizes['refine_step']):.1f} MB of weights against apr.onnx {_mb(sizes['apr']):.1f} MB.")
+                    f"{megabytes(sizes['refine_step']):.1f} MB of weights against apr.onnx {megabytes(sizes['apr']):.1f} MB.")
     if "image_encode" in case["stages"]:
         text.append(f"'paper' bundle: the first iteration also pays the separate image encoder, "
                     f"{case['stages']['image_encode']['p50_ms']:.2f} ms, a network as large as the APR's.")
@@ -160,7 +158,7 @@ def _explain_http(results: Results) -> str:
 
 def _rss_mb(results: Results) -> float | None:
     peak = results["derived"].get("service_peak_rss_bytes")
-    return None if peak is None else _mb(peak)
+    return None if peak is None else megabytes(peak)
 
 
 def _explain_rss(results: Results) -> str:
@@ -168,12 +166,12 @@ def _explain_rss(results: Results) -> str:
     if "service_peak_rss_bytes" not in d:
         return "the service was not measured"
     h = results["http"]
-    ready, sampled = _mb(h["ready_rss_bytes"]), _mb(h["sampled_peak_rss_bytes"])
+    ready, sampled = megabytes(h["ready_rss_bytes"]), megabytes(h["sampled_peak_rss_bytes"])
     reported = h["reported_peak_rss_bytes"]
     return (f"Process RSS of `larpose serve` (1 worker): {ready:.0f} MB once ready (Python, onnxruntime, FastAPI "
             f"and the sessions of {d['models_mb']:.1f} MB of graphs), {sampled:.0f} MB at most while sampled under "
             f"load (+{sampled - ready:.0f} MB)"
-            + ("" if reported is None else f"; its own high-water mark, start-up included, {_mb(reported):.0f} MB")
+            + ("" if reported is None else f"; its own high-water mark, start-up included, {megabytes(reported):.0f} MB")
             + ". The larger is judged.")
 
 

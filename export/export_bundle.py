@@ -15,13 +15,14 @@
 
 The bundle is built in a temporary sibling folder and renamed into place
 (``larpose.bundle.write_bundle``): a failing export leaves an existing bundle as it was.
+
+``main`` does step 1 and picks the samples; ``export_models`` does steps 2-5 for any APR and RPR (the
+service tests export untrained models with it).
 """
 
 from __future__ import annotations
 
-import importlib.metadata
 import logging
-import platform
 import shutil
 import tempfile
 import time
@@ -36,8 +37,8 @@ import onnxruntime as ort
 import torch
 from tqdm import tqdm
 
-import larpose
 from larpose.bundle import (
+    BATCH_DIM,
     POSE_CONVENTION,
     BundleManifest,
     DatasetInfo,
@@ -51,25 +52,26 @@ from larpose.bundle import (
 from larpose.data.index import load_split
 from larpose.data.labels_csv import LabelTable
 from larpose.errors import BundleError, CheckpointError, DatasetFormatError
+from larpose.provenance import dataset_labels_hash, package_versions, utc_now
 from larpose.scene_map import build_scene_map, write_scene_map
 from export.graphs import build_graphs
-from export.quantize import QUANTIZE_MODES, quantize_bundle, utc_now
+from export.quantize import QUANTIZE_MODES, quantize_bundle
 from export.signature import graph_signature, opset_of
+import models
 from models import pose_torch
 from models.ms_transformer import MSTransformer
 from models.pae_rpr import PAERPR
-from training.checkpoint import dataset_hash, load_checkpoint
+from training.checkpoint import load_checkpoint
 from training.loop import parent_record
-from training.train_apr import load_apr
-from training.train_rpr import load_rpr
 from training.transforms import ImageConfig, load_rgb, test_transform
 
 log = logging.getLogger(__name__)
 
 OPSET = 18
 """The exporter's native opset (torchlib is written at 18): no version conversion step."""
-BATCH_DIM = "batch"
 CHECK_RTOL, CHECK_ATOL = 1e-3, 1e-5
+EXPORT_PACKAGES = ("larpose", "python", "torch", "onnx", "onnxscript", "onnxruntime", "numpy")
+"""The versions a manifest records."""
 STAGE_FILES = {"apr": "apr.pt", "pae": "pae.pt", "rpr": "rpr.pt"}
 """Run stage -> checkpoint file in RUN_DIR (what ``larpose train all`` writes)."""
 _QUIET_LOGGERS = (
@@ -107,11 +109,12 @@ def load_run(run_dir: str | Path) -> Run:
     run_dir = Path(run_dir)
     paths = {stage: run_dir / name for stage, name in STAGE_FILES.items()}
     kinds = {"apr": "apr", "pae": "pae", "rpr": "pae_rpr"}
-    checkpoints = {}
+    checkpoints, loaded = {}, {}
     for stage, path in paths.items():
         if not path.is_file():
             raise CheckpointError(path, f"missing: train the {stage} stage first (larpose train all)")
         ckpt = load_checkpoint(path, kinds[stage])
+        loaded[stage] = models.load(ckpt)
         ckpt.pop("state_dict")
         ckpt.pop("optimizer", None)
         checkpoints[stage] = ckpt
@@ -122,7 +125,7 @@ def load_run(run_dir: str | Path) -> Run:
             raise CheckpointError(paths[stage], f"was trained on other scenes or data than {paths['apr'].name}")
     if checkpoints["rpr"].get("parents") != parent_record(run_dir, "apr", "pae"):
         raise CheckpointError(paths["rpr"], "was trained from other apr.pt / pae.pt files; retrain the rpr stage")
-    return Run(run_dir, load_apr(paths["apr"]), load_rpr(paths["rpr"]), checkpoints)
+    return Run(run_dir, loaded["apr"], loaded["rpr"], checkpoints)
 
 
 def pick_samples(labels: LabelTable, scenes: Sequence[str], per_scene: int) -> np.ndarray:
@@ -187,26 +190,20 @@ def check_graph(path: Path, name: str, module: torch.nn.Module, example: tuple[t
     return worst
 
 
-def example_inputs(run: Run, images_b3hw: torch.Tensor, scene_b: torch.Tensor) -> dict[str, tuple[torch.Tensor, ...]]:
+def example_inputs(apr: MSTransformer, rpr: PAERPR, images_b3hw: torch.Tensor,
+                   scene_b: torch.Tensor) -> dict[str, tuple[torch.Tensor, ...]]:
     """Real inputs of every graph: the images, and the APR's latents and pose of the true scene."""
     with torch.no_grad():
-        latents = run.apr.encode(images_b3hw)
-        out = run.apr.decode(latents, scene_b)
+        latents = apr.encode(images_b3hw)
+        out = apr.decode(latents, scene_b)
     t_b3, q_b4 = pose_torch.split_pose(out.pose)
     pose_b7 = pose_torch.join_pose(t_b3, pose_torch.normalize_quat(q_b4))
     refine = (out.latent_x, out.latent_q, pose_b7, scene_b)
     examples = {"apr": (images_b3hw,),
-                "refine_step": refine + (latents.memory,) if run.rpr.config.uses_memory else refine}
-    if run.rpr.visual_encoder is not None:
+                "refine_step": refine + (latents.memory,) if rpr.config.uses_memory else refine}
+    if rpr.visual_encoder is not None:
         examples["image_encoder"] = (images_b3hw,)
     return examples
-
-
-def package_versions() -> dict[str, str]:
-    out = {"larpose": larpose.__version__, "python": platform.python_version()}
-    for package in ("torch", "onnx", "onnxscript", "onnxruntime", "numpy"):
-        out[package] = importlib.metadata.version(package)
-    return out
 
 
 def run_metrics(run: Run) -> dict[str, Any] | None:
@@ -220,6 +217,103 @@ def run_metrics(run: Run) -> dict[str, Any] | None:
         "split": "test",
         "methods": test,
     }
+
+
+@dataclass(frozen=True)
+class SampleImage:
+    """An image to ship in the bundle's samples/ (and to trace the graphs with), with its ground truth."""
+
+    path: Path
+    scene: str
+    t: tuple[float, float, float]
+    q: tuple[float, float, float, float]
+
+
+def export_models(
+    apr: MSTransformer,
+    rpr: PAERPR,
+    out_dir: str | Path,
+    *,
+    scenes: Sequence[str],
+    image: ImageConfig,
+    samples: Sequence[SampleImage],
+    train_labels: LabelTable,
+    training: dict[str, Any],
+    dataset: DatasetInfo,
+    metrics: dict[str, Any] | None = None,
+    quantize: str | None = None,
+    default_iterations: int = 3,
+    max_iterations: int = 10,
+    overwrite: bool = False,
+) -> Path:
+    """Write the bundle of `apr` and `rpr` (steps 2-5 of the module docstring) to `out_dir`.
+
+    `samples` go to samples/ and trace the graphs; `train_labels` give the scene map; `training`,
+    `dataset` and `metrics` go into the manifest as they are.
+    """
+    if quantize is not None and quantize not in QUANTIZE_MODES:
+        raise ValueError(f"unknown quantization {quantize!r}; choose one of {QUANTIZE_MODES}")
+    if not 0 < default_iterations <= max_iterations:
+        raise ValueError(f"need 0 < default_iterations ({default_iterations}) <= max_iterations ({max_iterations})")
+    out_dir = Path(out_dir)
+    scenes = list(scenes)
+    mode = rpr.config.visual_encoder
+    graphs = build_graphs(apr, rpr)
+
+    def build(tmp: Path) -> BundleManifest:
+        images = []
+        manifest_samples: list[Sample] = []
+        (tmp / "samples").mkdir()
+        for sample in samples:
+            if not sample.path.is_file():
+                raise DatasetFormatError(sample.path, "sample image is missing")
+            n = sum(s.scene == sample.scene for s in manifest_samples)
+            file = f"samples/{sample.scene}-{n:03d}{sample.path.suffix.lower()}"
+            shutil.copyfile(sample.path, tmp / file)
+            images.append(test_transform(load_rgb(sample.path), image))
+            manifest_samples.append(Sample(file=file, scene=sample.scene, t=sample.t, q=sample.q))
+        images_b3hw = torch.stack(images)
+        if len(images_b3hw) == 1:  # torch.export specialises a batch of one: trace with two
+            images_b3hw = images_b3hw.repeat(2, 1, 1, 1)
+        scene_b = torch.tensor([scenes.index(s.scene) for s in manifest_samples], dtype=torch.int64)
+        scene_b = scene_b.repeat(len(images_b3hw) // len(scene_b))
+        examples = example_inputs(apr, rpr, images_b3hw, scene_b)
+
+        specs = {}
+        for name, module in tqdm(graphs.items(), desc="export", unit="graph"):
+            t0 = time.perf_counter()
+            path = export_graph(module, name, examples[name], tmp / f"{name}.onnx", mode)
+            if opset_of(path) != OPSET:
+                raise BundleError(path, f"the exporter wrote opset {opset_of(path)}, not {OPSET}")
+            diff = check_graph(path, name, module, examples[name], mode)
+            log.info("%s: exported in %.1f s, %.1f MB, max |onnxruntime - torch| %.2g",
+                     name, time.perf_counter() - t0, path.stat().st_size / 1e6, diff)
+            specs[name] = graph_spec(tmp, path.name, *graph_signature(path))
+
+        return BundleManifest(
+            bundle_id=bundle_id_for(specs),
+            created_utc=utc_now(),
+            scenes=scenes,
+            visual_encoder=mode,
+            preprocess=Preprocess(resize_shorter=image.resize, crop_size=image.crop, mean=image.mean, std=image.std),
+            graphs=specs,
+            opset=OPSET,
+            default_iterations=default_iterations,
+            max_iterations=max_iterations,
+            pose_convention=POSE_CONVENTION,
+            training=training,
+            dataset=dataset,
+            versions=package_versions(EXPORT_PACKAGES),
+            metrics=metrics,
+            samples=manifest_samples,
+            scene_map=write_scene_map(tmp, build_scene_map(train_labels, scenes)),
+        )
+
+    if quantize is None:
+        return write_bundle(out_dir, build, overwrite=overwrite)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out_dir.parent, prefix=f".{out_dir.name}.fp32.") as work:
+        return quantize_bundle(write_bundle(Path(work) / "fp32", build), out_dir, quantize, overwrite=overwrite)
 
 
 def main(
@@ -238,10 +332,6 @@ def main(
     `data_dir`: the dataset the run was trained on (default: the folder recorded in the
     checkpoints); its labels must hash as recorded. Samples come from its test split.
     """
-    if quantize is not None and quantize not in QUANTIZE_MODES:
-        raise ValueError(f"unknown quantization {quantize!r}; choose one of {QUANTIZE_MODES}")
-    if not 0 < default_iterations <= max_iterations:
-        raise ValueError(f"need 0 < default_iterations ({default_iterations}) <= max_iterations ({max_iterations})")
     if samples_per_scene < 1:
         raise ValueError(f"samples_per_scene must be >= 1, got {samples_per_scene}")
     out_dir = Path(out_dir)
@@ -253,78 +343,28 @@ def main(
     data_dir = Path(data_dir if data_dir is not None else recorded["dir"])
     if not data_dir.is_dir():
         raise DatasetFormatError(data_dir, "the run's dataset folder is missing (pass --data DIR)")
-    if dataset_hash(data_dir) != recorded["hash"]:
+    if dataset_labels_hash(data_dir) != recorded["hash"]:
         raise DatasetFormatError(data_dir, f"labels differ from those {run.run_dir / STAGE_FILES['apr']} was "
                                            f"trained on (dataset hash {recorded['hash'][:12]})")
     test = load_split(data_dir, "test")
     rows = pick_samples(test, run.scenes, samples_per_scene)
     if len(rows) == 0:
         raise DatasetFormatError(data_dir / "labels" / "test.csv", "no test frame of the run's scenes")
-    image = run.image
-    graphs = build_graphs(run.apr, run.rpr)
-
-    def build(tmp: Path) -> BundleManifest:
-        images = []
-        samples = []
-        (tmp / "samples").mkdir()
-        for row in rows:
-            src = data_dir / test.img_path[row]
-            if not src.is_file():
-                raise DatasetFormatError(src, "test image listed in labels/test.csv is missing")
-            scene = str(test.scene[row])
-            file = f"samples/{scene}-{sum(s.scene == scene for s in samples):03d}{src.suffix.lower()}"
-            shutil.copyfile(src, tmp / file)
-            images.append(test_transform(load_rgb(src), image))
-            samples.append(Sample(file=file, scene=scene, t=tuple(test.t[row]), q=tuple(test.q[row])))
-        images_b3hw = torch.stack(images)
-        if len(images_b3hw) == 1:  # torch.export specialises a batch of one: trace with two
-            images_b3hw = images_b3hw.repeat(2, 1, 1, 1)
-        scene_b = torch.tensor([run.scenes.index(s.scene) for s in samples], dtype=torch.int64)
-        scene_b = scene_b.repeat(len(images_b3hw) // len(scene_b))
-        examples = example_inputs(run, images_b3hw, scene_b)
-
-        specs = {}
-        for name, module in tqdm(graphs.items(), desc="export", unit="graph"):
-            t0 = time.perf_counter()
-            mode = run.rpr.config.visual_encoder
-            path = export_graph(module, name, examples[name], tmp / f"{name}.onnx", mode)
-            if opset_of(path) != OPSET:
-                raise BundleError(path, f"the exporter wrote opset {opset_of(path)}, not {OPSET}")
-            diff = check_graph(path, name, module, examples[name], mode)
-            log.info("%s: exported in %.1f s, %.1f MB, max |onnxruntime - torch| %.2g",
-                     name, time.perf_counter() - t0, path.stat().st_size / 1e6, diff)
-            specs[name] = graph_spec(tmp, path.name, *graph_signature(path))
-
-        training = {
-            stage: {k: ckpt[k] for k in ("kind", "model_config", "train_config", "epoch", "step", "versions")}
-            | ({"components": ckpt["components"]} if "components" in ckpt else {})
-            for stage, ckpt in run.checkpoints.items()
-        }
-        return BundleManifest(
-            bundle_id=bundle_id_for(specs),
-            created_utc=utc_now(),
-            scenes=run.scenes,
-            visual_encoder=run.rpr.config.visual_encoder,
-            preprocess=Preprocess(resize_shorter=image.resize, crop_size=image.crop, mean=image.mean, std=image.std),
-            graphs=specs,
-            opset=OPSET,
-            default_iterations=default_iterations,
-            max_iterations=max_iterations,
-            pose_convention=POSE_CONVENTION,
-            training=training,
-            dataset=DatasetInfo(name=data_dir.resolve().name, hash=recorded["hash"]),
-            versions=package_versions(),
-            metrics=run_metrics(run),
-            samples=samples,
-            scene_map=write_scene_map(tmp, build_scene_map(load_split(data_dir, "train"), run.scenes)),
-        )
-
-    if quantize is None:
-        write_bundle(out_dir, build, overwrite=overwrite)
-    else:
-        out_dir.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=out_dir.parent, prefix=f".{out_dir.name}.fp32.") as work:
-            quantize_bundle(write_bundle(Path(work) / "fp32", build), out_dir, quantize, overwrite=overwrite)
+    for row in rows:
+        if not (data_dir / test.img_path[row]).is_file():
+            raise DatasetFormatError(data_dir / test.img_path[row], "test image listed in labels/test.csv is missing")
+    samples = [SampleImage(data_dir / test.img_path[row], str(test.scene[row]), tuple(test.t[row]), tuple(test.q[row]))
+               for row in rows]
+    training = {
+        stage: {k: ckpt[k] for k in ("kind", "model_config", "train_config", "epoch", "step", "versions")}
+        | ({"components": ckpt["components"]} if "components" in ckpt else {})
+        for stage, ckpt in run.checkpoints.items()
+    }
+    export_models(
+        run.apr, run.rpr, out_dir, scenes=run.scenes, image=run.image, samples=samples,
+        train_labels=load_split(data_dir, "train"), training=training,
+        dataset=DatasetInfo(name=data_dir.resolve().name, hash=recorded["hash"]), metrics=run_metrics(run),
+        quantize=quantize, default_iterations=default_iterations, max_iterations=max_iterations, overwrite=overwrite,
+    )
     log.info("bundle %s written in %.1f s", out_dir, time.perf_counter() - started)
     return out_dir
-

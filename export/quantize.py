@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import logging
 import shutil
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Literal
 
@@ -23,16 +22,13 @@ from tqdm import tqdm
 from export.signature import graph_signature
 from larpose.bundle import MANIFEST_NAME, BundleManifest, bundle_id_for, graph_spec, load_manifest, write_bundle
 from larpose.errors import BundleError
+from larpose.provenance import utc_now
 
 log = logging.getLogger(__name__)
 
 QuantizeMode = Literal["int8"]
 QUANTIZE_MODES: tuple[str, ...] = ("int8",)
 
-
-def utc_now() -> str:
-    """The manifest's ``created_utc``: ISO 8601, seconds, UTC."""
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
 def quantize_graph(src: str | Path, dst: str | Path, mode: QuantizeMode = "int8") -> Path:

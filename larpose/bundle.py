@@ -5,13 +5,15 @@ lists and a few sample images::
 
     manifest.json          BundleManifest, written by ``write_bundle``
     apr.onnx               image [batch,3,H,W] -> scene_logp [batch,S], pose_all [batch,S,7],
-                           latent_x_all [batch,S,256], latent_q_all [batch,S,256]
+                           latent_x_all [batch,S,D], latent_q_all [batch,S,D]
     image_encoder.onnx     (visual_encoder == "paper" only) image -> latent_x_all, latent_q_all
-    refine_step.onnx       latent_x, latent_q [batch,256], pose [batch,7], scene int64 [batch]
+    refine_step.onnx       latent_x, latent_q [batch,D], pose [batch,7], scene int64 [batch]
                            -> refined_pose [batch,7] (q unit, w >= 0), rel_pose [batch,7] (raw)
 
-With ``visual_encoder == "tokens"`` the APR also outputs ``memory`` [batch,M,256] (its image
+With ``visual_encoder == "tokens"`` the APR also outputs ``memory`` [batch,M,D] (its image
 tokens) and refine_step takes it as a fifth input: computed once per image, read by every step.
+The names are ``GRAPH_IO`` / ``graph_io``, the dtypes and shapes ``TENSORS``; the manifest is checked
+against both, and the exporter, the service and the benchmarks read them from here.
     samples/*.png          test-split images, ground truth in ``manifest.samples``
     scene_map.json         (optional) the scenes' top-down maps, ``larpose.scene_map``
 
@@ -35,10 +37,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from larpose.errors import BundleError, ChecksumMismatch
 from larpose.fsio import atomic_dir, atomic_write_text
+from larpose.provenance import file_sha256
 
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"
-LATENT_DIM = 256
+BATCH_DIM = "batch"
+"""The name of every graph's dynamic first dimension."""
 GRAPH_NAMES = {
     "shared": ("apr", "refine_step"),
     "paper": ("apr", "image_encoder", "refine_step"),
@@ -55,7 +59,25 @@ GRAPH_IO = {
 pose is named ``refined_pose``, not ``pose``: ONNX forbids a graph output with the name of a graph input."""
 
 MEMORY = "memory"
-"""The APR's image tokens (batch, M, LATENT_DIM): an APR output and a refine_step input of "tokens" bundles."""
+"""The APR's image tokens (batch, M, D): an APR output and a refine_step input of "tokens" bundles."""
+
+TENSORS: dict[str, tuple[str, tuple[int | str, ...]]] = {
+    "image": ("float32", (BATCH_DIM, 3, "H", "W")),
+    "scene_logp": ("float32", (BATCH_DIM, "S")),
+    "pose_all": ("float32", (BATCH_DIM, "S", 7)),
+    "latent_x_all": ("float32", (BATCH_DIM, "S", "D")),
+    "latent_q_all": ("float32", (BATCH_DIM, "S", "D")),
+    MEMORY: ("float32", (BATCH_DIM, "M", "D")),
+    "latent_x": ("float32", (BATCH_DIM, "D")),
+    "latent_q": ("float32", (BATCH_DIM, "D")),
+    "pose": ("float32", (BATCH_DIM, 7)),
+    "scene": ("int64", (BATCH_DIM,)),
+    "refined_pose": ("float32", (BATCH_DIM, 7)),
+    "rel_pose": ("float32", (BATCH_DIM, 7)),
+}
+"""dtype and shape of every contract tensor. ``batch`` is the graphs' dynamic dimension; S is the
+number of scenes and H = W the preprocess crop (both fixed by the manifest); D (the latent width)
+and M (the number of image tokens) are whatever the models have, the same in every graph."""
 
 
 def graph_io(visual_encoder: str) -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
@@ -65,6 +87,7 @@ def graph_io(visual_encoder: str) -> dict[str, tuple[tuple[str, ...], tuple[str,
         return GRAPH_IO
     (apr_in, apr_out), (refine_in, refine_out) = GRAPH_IO["apr"], GRAPH_IO["refine_step"]
     return {"apr": (apr_in, apr_out + (MEMORY,)), "refine_step": (refine_in + (MEMORY,), refine_out)}
+
 
 POSE_CONVENTION = (
     "pose = [t (3), q (4)]: t is the camera centre in the world frame in metres; q is the "
@@ -88,6 +111,17 @@ def _check_sha256(value: str) -> str:
     if len(value) != 64 or not set(value) <= _HEX:
         raise ValueError(f"{value!r} is not a lowercase hex sha256 digest")
     return value
+
+
+def _check_tensor(graph: str, tensor: TensorSpec, sizes: dict[str, int | str]) -> None:
+    """ValueError unless `tensor` has its TENSORS dtype and shape; binds D and M in `sizes` on first sight."""
+    dtype, shape = TENSORS[tensor.name]
+    bound = [sizes.setdefault(d, got) if isinstance(d, str) and d != BATCH_DIM else d
+             for d, got in zip(shape, tensor.shape)]
+    if tensor.dtype != dtype or len(tensor.shape) != len(shape) or tensor.shape != bound:
+        symbolic = ", ".join(str(d) for d in shape)
+        raise ValueError(f"graph {graph!r} tensor {tensor.name!r} is {tensor.dtype} {tensor.shape}; the contract "
+                         f"says {dtype} [{symbolic}] with {', '.join(f'{k}={v}' for k, v in sizes.items())}")
 
 
 class _Strict(BaseModel):
@@ -211,6 +245,8 @@ class BundleManifest(_Strict):
             raise ValueError(
                 f"visual_encoder {self.visual_encoder!r} needs graphs {sorted(expected)}, got {sorted(self.graphs)}"
             )
+        sizes: dict[str, int | str] = {"S": len(self.scenes), "H": self.preprocess.crop_size,
+                                       "W": self.preprocess.crop_size}
         for name, graph in self.graphs.items():
             want_in, want_out = graph_io(self.visual_encoder)[name]
             if tuple(graph.input_names()) != want_in or tuple(graph.output_names()) != want_out:
@@ -218,6 +254,8 @@ class BundleManifest(_Strict):
                     f"graph {name!r} has inputs {graph.input_names()} and outputs {graph.output_names()}; "
                     f"the contract names inputs {list(want_in)} and outputs {list(want_out)}"
                 )
+            for tensor in graph.inputs + graph.outputs:
+                _check_tensor(name, tensor, sizes)
         if self.default_iterations > self.max_iterations:
             raise ValueError(f"default_iterations {self.default_iterations} > max_iterations {self.max_iterations}")
         for sample in self.samples:
@@ -245,15 +283,6 @@ class BundleManifest(_Strict):
         return [f.file for f in self.checksummed_files()] + [s.file for s in self.samples]
 
 
-def sha256_file(path: str | Path, chunk_bytes: int = 1 << 20) -> str:
-    """Lowercase hex sha256 of a file's bytes, read in chunks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk_bytes):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def bundle_id_for(graphs: dict[str, GraphSpec]) -> str:
     """'larpose-' + the first 12 hex digits of a sha256 over the graphs' names and digests."""
     digest = hashlib.sha256()
@@ -266,7 +295,7 @@ def bundle_id_for(graphs: dict[str, GraphSpec]) -> str:
 
 def file_spec(bundle_dir: str | Path, file: str) -> FileSpec:
     """FileSpec of `file` (relative to `bundle_dir`), with its sha256 computed now."""
-    return FileSpec(file=file, sha256=sha256_file(Path(bundle_dir) / file))
+    return FileSpec(file=file, sha256=file_sha256(Path(bundle_dir) / file))
 
 
 def graph_spec(
@@ -279,7 +308,7 @@ def graph_spec(
     """GraphSpec of an ONNX file already written into `bundle_dir`, checksums computed now."""
     return GraphSpec(
         file=file,
-        sha256=sha256_file(Path(bundle_dir) / file),
+        sha256=file_sha256(Path(bundle_dir) / file),
         inputs=list(inputs),
         outputs=list(outputs),
         data_files=[file_spec(bundle_dir, f) for f in data_files],
@@ -324,7 +353,7 @@ def load_manifest(bundle_dir: str | Path, verify: bool = True) -> BundleManifest
             raise BundleError(bundle_dir / file, f"listed in {MANIFEST_NAME} but missing")
     if verify:
         for spec in manifest.checksummed_files():
-            actual = sha256_file(bundle_dir / spec.file)
+            actual = file_sha256(bundle_dir / spec.file)
             if actual != spec.sha256:
                 raise ChecksumMismatch(bundle_dir / spec.file, spec.sha256, actual)
     return manifest

@@ -1,28 +1,36 @@
 """The `larpose` command: one subcommand per pipeline step.
 
-Each entry of COMMAND_MODULES is a torch-free module with ``register(subparsers)``, which adds
-its subcommand and sets ``handler`` on its parser; handlers import their step lazily, so
-``larpose serve`` never imports torch. Logging is configured here and nowhere else; a
-LarposeError ends as one clear line and exit code 1, without a traceback.
+The steps register themselves: each entry point of the group ``COMMAND_GROUP`` (pyproject.toml) is a
+torch-free ``register(subparsers)`` that adds its subcommand and sets ``handler`` on its parser;
+handlers import their step lazily, so ``larpose serve`` never imports torch. The core names no
+package above it: an entry whose package is not installed (the serve image has no ``training/``)
+is left out. Logging is configured here and nowhere else; a LarposeError ends as one clear line and
+exit code 1, without a traceback.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import sys
+from collections.abc import Callable
+from importlib.metadata import entry_points
 
 from larpose.errors import LarposeError
 
-COMMAND_MODULES = (
-    "larpose.data.cli",
-    "training.cli",
-    "training.experiments_cli",
-    "export.cli",
-    "service.cli",
-    "bench.cli",
-)
+COMMAND_GROUP = "larpose.commands"
+
+
+def command_registrars() -> dict[str, Callable[[argparse._SubParsersAction], None]]:
+    """{entry point module: its ``register``} of every installed ``COMMAND_GROUP`` entry, in order."""
+    out = {}
+    for entry in entry_points(group=COMMAND_GROUP):
+        try:
+            out[entry.module] = entry.load()
+        except ModuleNotFoundError as exc:
+            if exc.name is None or not entry.module.startswith(exc.name):
+                raise  # a broken import inside an installed package, not an absent package
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,8 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(subparsers)
+    for register in command_registrars().values():
+        register(subparsers)
     return parser
 
 

@@ -51,11 +51,9 @@ class ConcatPAERPRConfig:
 class _ImageBranch(nn.Module):
     """Lite0 -> global average pool -> (FC+ReLU for x, FC+ReLU for q), each (B, d_latent)."""
 
-    def __init__(self, d_latent: int, pretrained: bool):
+    def __init__(self, d_latent: int):
         super().__init__()
         self.backbone = EfficientNetLite0(last_feature="reduction_5")  # up to the 1280-ch head conv, no classifier
-        if pretrained:
-            load_imagenet_weights(self.backbone)
         self.fc_x = nn.Sequential(nn.Linear(HEAD_CHANNELS, d_latent), nn.ReLU())
         self.fc_q = nn.Sequential(nn.Linear(HEAD_CHANNELS, d_latent), nn.ReLU())
 
@@ -85,14 +83,25 @@ def _mlp(in_dim: int, hidden_dims: tuple[int, ...], dropout: float, out_dim: int
     return nn.Sequential(*layers)
 
 
+def _with_pretrained_backbone(model: ImageRPR | ConcatPAERPR) -> ImageRPR | ConcatPAERPR:
+    if model.config.pretrained_backbone:
+        load_imagenet_weights(model.image_branch.backbone)
+    return model
+
+
 class ImageRPR(nn.Module):
     """forward(query_img (B,3,H,W), reference_img (B,3,H,W)) -> rel pose (B, 7) query -> reference."""
 
     def __init__(self, config: ImageRPRConfig):
         super().__init__()
         self.config = config
-        self.image_branch = _ImageBranch(config.d_latent, config.pretrained_backbone)
+        self.image_branch = _ImageBranch(config.d_latent)
         self.heads = _ConcatHeads(config.d_latent, config.hidden_dims, config.dropout)
+
+    @classmethod
+    def build(cls, config: ImageRPRConfig) -> ImageRPR:
+        """A model to train: the backbone's ImageNet weights loaded when ``config.pretrained_backbone``."""
+        return _with_pretrained_backbone(cls(config))
 
     def forward(self, query_img_b3hw: torch.Tensor, reference_img_b3hw: torch.Tensor) -> torch.Tensor:
         b = query_img_b3hw.shape[0]
@@ -108,12 +117,17 @@ class ConcatPAERPR(nn.Module):
     def __init__(self, config: ConcatPAERPRConfig, pae: PoseAutoEncoder):
         super().__init__()
         self.config = config
-        self.image_branch = _ImageBranch(config.d_latent, config.pretrained_backbone)
+        self.image_branch = _ImageBranch(config.d_latent)
         self.pae = pae
         d_pae = pae.config.d_model
         self.pae_fc_x = nn.Sequential(nn.Linear(d_pae, config.d_latent), nn.ReLU())
         self.pae_fc_q = nn.Sequential(nn.Linear(d_pae, config.d_latent), nn.ReLU())
         self.heads = _ConcatHeads(config.d_latent, config.hidden_dims, config.dropout)
+
+    @classmethod
+    def build(cls, config: ConcatPAERPRConfig, pae: PoseAutoEncoder) -> ConcatPAERPR:
+        """A model to train on `pae`: the backbone's ImageNet weights loaded when ``config.pretrained_backbone``."""
+        return _with_pretrained_backbone(cls(config, pae))
 
     def forward(self, query_img_b3hw: torch.Tensor, reference_pose_b7: torch.Tensor, scene_b: torch.Tensor) -> torch.Tensor:
         z_x, z_q = self.image_branch(query_img_b3hw)

@@ -120,7 +120,8 @@ class _Branch(nn.Module):
 
 
 class MSTransformer(nn.Module):
-    """Multi-scene APR. See the module docstring; shapes on each method."""
+    """Multi-scene APR. See the module docstring; shapes on each method. The constructor reads no
+    weights (what a checkpoint is loaded into); ``build`` makes a model to train."""
 
     def __init__(self, config: MSTransformerConfig):
         super().__init__()
@@ -128,8 +129,6 @@ class MSTransformer(nn.Module):
         reduction = {info["name"]: info["reduction"] for info in lite0_feature_info()}
         deepest = max((config.feature_t, config.feature_rot), key=lambda name: reduction[name])
         self.backbone = EfficientNetLite0(last_feature=deepest)  # layers past the deepest map are never built
-        if config.pretrained_backbone:
-            load_imagenet_weights(self.backbone)
         c = config
         self.position_embedding = PositionEmbeddingLearned(c.d_model, c.position_table_size)
         self.branch_t = _Branch(self.backbone.feature_channels(c.feature_t), c, c.enc_layers_t, c.dec_layers_t)
@@ -137,6 +136,15 @@ class MSTransformer(nn.Module):
         self.scene_embed = nn.Linear(2 * c.d_model, 1)
         self.regressor_head_t = PoseRegressor(c.d_model, 3)
         self.regressor_head_rot = PoseRegressor(c.d_model, 4)
+
+
+    @classmethod
+    def build(cls, config: MSTransformerConfig) -> MSTransformer:
+        """A model to train: the backbone's ImageNet weights loaded when ``config.pretrained_backbone``."""
+        model = cls(config)
+        if config.pretrained_backbone:
+            load_imagenet_weights(model.backbone)
+        return model
 
     def feature_maps(self, img_b3hw: torch.Tensor) -> dict[str, torch.Tensor]:
         """The backbone maps the branches read, {name: (B, C, h, w)}, of normalised images."""

@@ -25,8 +25,8 @@ from torch import nn
 
 from models import pose_torch
 from models.layers import PoseRegressor, TransformerDecoder, TransformerEncoder
-from models.ms_transformer import MSTransformer, MSTransformerConfig
-from models.pose_autoencoder import PAEConfig, PoseAutoEncoder
+from models.ms_transformer import MSTransformer
+from models.pose_autoencoder import PoseAutoEncoder
 
 
 @dataclass(frozen=True)
@@ -101,18 +101,6 @@ class PAERPR(nn.Module):
                 nn.init.kaiming_normal_(m.weight)
         self.pae = pae
         self.visual_encoder = visual_encoder
-
-    @classmethod
-    def build(
-        cls, config: PAERPRConfig, pae_config: PAEConfig, apr_config: MSTransformerConfig | None = None
-    ) -> PAERPR:
-        """Fresh submodules from configs (to load a checkpoint into); ``apr_config`` only in "paper" mode."""
-        visual_encoder = None
-        if config.visual_encoder == "paper":
-            if apr_config is None:
-                raise ValueError("visual_encoder='paper' needs apr_config")
-            visual_encoder = MSTransformer(apr_config)
-        return cls(config, PoseAutoEncoder(pae_config), visual_encoder)
 
     def encode_image(self, img_b3hw: torch.Tensor, scene_b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Query image latents (B, d) x2 of scene ``scene_b`` from the RPR's own MS-Transformer ("paper" mode)."""

@@ -23,31 +23,50 @@ from pathlib import Path
 from larpose.errors import MissingExtraError
 
 _FLAGS = (
-    # (flag, Settings field, type, help)
-    ("--bundle", "bundle_dir", Path, "model bundle folder (default: the committed service/default_bundle)"),
-    ("--host", "host", str, "interface to listen on (default 127.0.0.1; 0.0.0.0 for all)"),
-    ("--port", "port", int, "TCP port (default 8000)"),
-    ("--workers", "workers", int, "uvicorn worker processes (default 1)"),
+    # (flag, Settings field, type, help); the help gets the field's default when it is shown
+    ("--bundle", "bundle_dir", Path, "model bundle folder"),
+    ("--host", "host", str, "interface to listen on (0.0.0.0 for all)"),
+    ("--port", "port", int, "TCP port"),
+    ("--workers", "workers", int, "uvicorn worker processes"),
     ("--threads", "threads", int, "onnxruntime intra-op threads per session (default: physical cores // workers)"),
-    ("--max-body-bytes", "max_body_bytes", int, "largest request body in bytes (default 10 MiB)"),
-    ("--header-timeout", "header_timeout_s", float, "seconds for a request's line and headers (default 10)"),
-    ("--body-timeout", "body_timeout_s", float, "seconds for a request's whole body (default 30)"),
-    ("--keep-alive-timeout", "keep_alive_timeout_s", int, "seconds an idle keep-alive connection stays (default 5)"),
-    ("--max-connections", "max_connections", int, "open connections per worker before 503 (default 64)"),
-    ("--shutdown-timeout", "shutdown_timeout_s", int, "seconds to drain on SIGTERM (default 30)"),
-    ("--max-image-pixels", "max_image_pixels", int, "largest image, width * height (default 40,000,000)"),
-    ("--max-aspect-ratio", "max_aspect_ratio", float, "largest longer / shorter image side (default 10)"),
+    ("--max-body-bytes", "max_body_bytes", int, "largest request body in bytes"),
+    ("--header-timeout", "header_timeout_s", float, "seconds for a request's line and headers"),
+    ("--body-timeout", "body_timeout_s", float, "seconds for a request's whole body"),
+    ("--keep-alive-timeout", "keep_alive_timeout_s", int, "seconds an idle keep-alive connection stays"),
+    ("--max-connections", "max_connections", int, "open connections per worker before 503"),
+    ("--shutdown-timeout", "shutdown_timeout_s", int, "seconds to drain on SIGTERM"),
+    ("--max-image-pixels", "max_image_pixels", int, "largest image, width * height"),
+    ("--max-aspect-ratio", "max_aspect_ratio", float, "largest longer / shorter image side"),
     ("--max-iterations", "max_iterations", int, "cap on refinement steps per request (default: the bundle's)"),
-    ("--inference-concurrency", "inference_concurrency", int, "requests inferring at once per worker (default 1)"),
-    ("--max-queued", "max_queued", int, "requests waiting for a slot before 503 (default 2)"),
-    ("--warmup-runs", "warmup_runs", int, "pipeline runs before reporting ready (default 2)"),
-    ("--benchmark-max-repeats", "benchmark_max_repeats", int, "largest repeats per benchmark call (default 200)"),
-    ("--max-batch", "max_batch", int, "most images in one OIP v2 inference request (default 8)"),
+    ("--inference-concurrency", "inference_concurrency", int, "requests inferring at once per worker"),
+    ("--max-queued", "max_queued", int, "requests waiting for a slot before 503"),
+    ("--warmup-runs", "warmup_runs", int, "pipeline runs before reporting ready"),
+    ("--benchmark-max-repeats", "benchmark_max_repeats", int, "largest repeats per benchmark call"),
+    ("--max-batch", "max_batch", int, "most images in one OIP v2 inference request"),
     ("--converged-max-step-m", "converged_max_step_m", float,
-     "converged when the last refinement step moved the camera by at most this many metres (default 0.05)"),
+     "converged when the last refinement step moved the camera by at most this many metres"),
     ("--converged-max-step-deg", "converged_max_step_deg", float,
-     "... and turned it by at most this many degrees (default 1.0)"),
+     "... and turned it by at most this many degrees"),
 )
+
+
+class _SettingsDefaultsFormatter(argparse.HelpFormatter):
+    """Adds each flag's ``Settings`` default to its help, read only when the help is shown (the
+    settings import onnxruntime; without the serve extra the help goes without them)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = super()._get_help_string(action) or ""
+        default = _settings_defaults().get(action.dest)
+        return text if default is None else f"{text} (default {default})"
+
+
+@functools.cache
+def _settings_defaults() -> dict[str, object]:
+    try:
+        from service.settings import Settings
+    except ImportError:
+        return {}
+    return {name: field.default for name, field in Settings.model_fields.items()}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -56,6 +75,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="serve the re-localization HTTP API (FastAPI + onnxruntime, no torch)",
         description="Serve POST /v1/localize and friends. Every flag can also be set as LARPOSE_<FIELD>, "
         "e.g. LARPOSE_PORT=9000; flags win.",
+        formatter_class=_SettingsDefaultsFormatter,
     )
     for flag, field, kind, text in _FLAGS:
         serve.add_argument(flag, dest=field, type=kind, default=None, help=f"{text}; env LARPOSE_{field.upper()}")

@@ -12,7 +12,6 @@ from fastapi import Depends, Query, Request
 
 from larpose.pose import normalize_pose
 
-from service.pipeline import Localizer
 from service.problems import ProblemError
 from service.settings import Settings
 from service.state import ServiceState
@@ -30,16 +29,11 @@ def get_settings(service: ServiceDep) -> Settings:
     return service.settings
 
 
-def get_localizer(service: ServiceDep) -> Localizer:
-    return service.localizer
-
-
 def get_request_id(request: Request) -> str:
     return request.state.request_id
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
-LocalizerDep = Annotated[Localizer, Depends(get_localizer)]
 RequestIdDep = Annotated[str, Depends(get_request_id)]
 
 

@@ -8,12 +8,8 @@ N times ``refine_step(latents, pose, scene)`` -> final pose. The image is encode
 iteration runs only the small refine graph. The size of the last step (how far it moved the
 pose) is reported with a ``converged`` flag by a ``ConvergenceRule``.
 
-Session options (one session per graph, created once, after any worker fork):
-``intra_op_num_threads`` = the caller's count (Settings: physical cores // workers), because the
-default pins one thread per physical core of the host and several workers would oversubscribe;
-``inter_op_num_threads`` = 1 and ``ORT_SEQUENTIAL`` (the graphs are chains, parallel mode only
-adds threads); ``ORT_ENABLE_ALL`` graph optimisations; thread spinning off, so idle pools do not
-burn the cores other workers and requests need; ``CPUExecutionProvider`` named explicitly.
+One session per graph, created once, after any worker fork, with ``larpose.sessions``' options
+(intra-op threads = the caller's count; Settings: physical cores // workers).
 The batch dimension is dynamic (a batch of B images runs each graph once with B rows); the
 image size is static (crop_size square).
 
@@ -37,6 +33,7 @@ from larpose.bundle import MEMORY, BundleManifest, GraphSpec, graph_io, load_man
 from larpose.errors import BundleError
 from larpose.pose import normalize_pose, orientation_error_deg, position_error_m
 from larpose.preprocess import preprocess_image
+from larpose.sessions import cpu_session
 
 _ORT_DTYPES = {"float32": "tensor(float)", "int64": "tensor(int64)"}
 
@@ -113,18 +110,6 @@ class LocalizationResult:
     """Of the whole pass; a batch's results share it."""
 
 
-def session_options(threads: int) -> ort.SessionOptions:
-    """The documented CPU session options (see the module docstring)."""
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    options.add_session_config_entry("session.inter_op.allow_spinning", "0")
-    return options
-
-
 def _check_signature(path: Path, name: str, spec: GraphSpec, session: ort.InferenceSession,
                      io: dict[str, tuple[tuple[str, ...], tuple[str, ...]]]) -> None:
     """The session's inputs and outputs must be the contract's and match the manifest's specs."""
@@ -165,13 +150,11 @@ class Localizer:
         self.threads = threads
         self.convergence = convergence
         self.bundle_bytes = sum((self.bundle_dir / f).stat().st_size for f in manifest.files())
-        options = session_options(threads)
         self._sessions: dict[str, ort.InferenceSession] = {}
         for name, spec in manifest.graphs.items():
             path = self.bundle_dir / spec.file
             try:
-                session = ort.InferenceSession(str(path), sess_options=options,
-                                               providers=["CPUExecutionProvider"])
+                session = cpu_session(path, threads)
             except Exception as exc:  # onnxruntime raises several private exception types
                 raise BundleError(path, f"onnxruntime cannot load the graph: {exc}") from None
             _check_signature(path, name, spec, session, self._io)

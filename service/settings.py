@@ -15,6 +15,8 @@ from service.pipeline import ConvergenceRule
 
 DEFAULT_BUNDLE_DIR = Path(__file__).resolve().parent / "default_bundle"
 """The bundle committed with the code; ``larpose serve`` uses it unless told otherwise."""
+DEFAULT_BUNDLE_MAX_BYTES = 30_000_000
+"""Size budget of the committed bundle, all its files (scripts/build-default-bundle refuses a larger one)."""
 
 
 class Settings(BaseSettings):

@@ -44,7 +44,7 @@ def _smoke_profile(visual_encoder: str = "shared"):
 def pipeline_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     pytest.importorskip("skimage")  # the synth extra renders the textures
     from larpose.data.index import main as index_main
-    from larpose.synth.render import SynthConfig
+    from larpose.synth.plan import SynthConfig
     from larpose.synth.render import main as synth_main
     from larpose.synth.scenes import SCENES
 

@@ -19,7 +19,7 @@ from tqdm import tqdm
 from larpose.fsio import atomic_write_bytes
 from models.ms_transformer import MSTransformer
 from training.datasets import FrameImages, Split, inference_batches
-from training.loop import file_sha256
+from larpose.provenance import file_sha256
 from training.profiles import Profile
 from training.transforms import ImageConfig
 

@@ -8,53 +8,36 @@ so ``torch.load(path, weights_only=True)`` can read every checkpoint larpose wri
 
 from __future__ import annotations
 
-import hashlib
 import io
-import platform
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
+from torch import nn
 
-import larpose
+import models
+
 from larpose.errors import CheckpointError
 from larpose.fsio import atomic_write_bytes
+from larpose.provenance import dataset_labels_hash, package_versions
 
 KINDS = ("apr", "pae", "pae_rpr", "image_rpr", "concat_pae_rpr")
 REQUIRED_KEYS = (
     "kind", "model_config", "state_dict", "optimizer", "epoch", "step", "scenes", "dataset",
     "train_config", "versions", "metrics",
 )
-_DATASET_FILES = ("scenes.json", "intrinsics.json", "labels/train.csv", "labels/val.csv", "labels/test.csv")
+
+
+CHECKPOINT_PACKAGES = ("larpose", "python", "torch", "numpy")
+"""The versions a checkpoint records."""
 
 
 def versions() -> dict[str, str]:
-    return {
-        "larpose": getattr(larpose, "__version__", "unknown"),
-        "python": platform.python_version(),
-        "torch": str(torch.__version__),
-        "numpy": str(np.__version__),
-    }
-
-
-def dataset_hash(data_dir: str | Path) -> str:
-    """sha256 over the dataset's scene list, intrinsics and label CSVs (those present).
-
-    The labels hold every image path and pose, so two folders with the same hash hold the same
-    frames and labels; image pixels are not hashed (that would read the whole dataset).
-    """
-    data_dir = Path(data_dir)
-    digest = hashlib.sha256()
-    for name in _DATASET_FILES:
-        path = data_dir / name
-        if path.is_file():
-            digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
-    return digest.hexdigest()
+    return package_versions(CHECKPOINT_PACKAGES)
 
 
 def dataset_info(data_dir: str | Path) -> dict[str, str]:
-    return {"dir": str(Path(data_dir).resolve()), "hash": dataset_hash(data_dir)}
+    return {"dir": str(Path(data_dir).resolve()), "hash": dataset_labels_hash(data_dir)}
 
 
 def save_checkpoint(path: str | Path, checkpoint: dict[str, Any]) -> Path:
@@ -101,3 +84,8 @@ def check_same_dataset(checkpoint: dict[str, Any], path: str | Path, scenes: lis
         raise CheckpointError(path, f"was trained on scenes {checkpoint['scenes']}, this dataset has {scenes}")
     if checkpoint["dataset"]["hash"] != data_hash:
         raise CheckpointError(path, "was trained on a different dataset (labels hash differs); pass --overwrite to retrain")
+
+
+def load_model(path: str | Path, kind: str) -> nn.Module:
+    """The model of the `kind` checkpoint at `path`, in eval mode (``models.load``)."""
+    return models.load(load_checkpoint(path, kind))

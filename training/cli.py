@@ -12,10 +12,10 @@ import importlib.util
 from pathlib import Path
 
 from larpose.errors import MissingExtraError
+from training.names import PROFILE_NAMES
 
 STAGES = ("apr", "pae", "rpr", "baselines")
 CHAIN = ("apr", "pae", "rpr")
-PROFILE_NAMES = ("smoke", "cpu", "paper")
 
 
 def _fraction(text: str) -> float:

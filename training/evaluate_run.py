@@ -41,14 +41,13 @@ from larpose.fsio import atomic_write_json, atomic_write_text
 from larpose.metrics import pose_errors
 from models.ms_transformer import MSTransformer
 from models.pae_rpr import PAERPR
-from training.checkpoint import check_same_dataset, dataset_hash, dataset_info, load_checkpoint, versions
+from larpose.provenance import dataset_labels_hash, file_sha256
+from training.checkpoint import check_same_dataset, dataset_info, load_checkpoint, load_model, versions
 from training.datasets import FrameImages, Split, load_dataset
 from training.apr_cache import cached_apr_latents
 from training.evaluate import NEAREST_ROW, NON_POSE_KEYS, headline, localize_frames, score, uses_cached_apr
-from training.loop import file_sha256, parent_record, torch_threads
+from training.loop import parent_record, torch_threads
 from training.retrieval import baseline_poses
-from training.train_apr import load_apr
-from training.train_rpr import load_rpr
 from training.transforms import ColorJitterConfig, ImageConfig
 
 log = logging.getLogger(__name__)
@@ -100,7 +99,7 @@ def load_run(run_dir: Path, data_dir: Path, scene_list: SceneList, with_rpr: boo
     """The APR (and RPR) of RUN_DIR; CheckpointError unless they belong to this dataset and each other."""
     apr_path = run_dir / "apr.pt"
     apr_ckpt = load_checkpoint(apr_path, "apr")
-    check_same_dataset(apr_ckpt, apr_path, list(scene_list.names), dataset_hash(data_dir))
+    check_same_dataset(apr_ckpt, apr_path, list(scene_list.names), dataset_labels_hash(data_dir))
     checkpoints = {"apr.pt": file_sha256(apr_path)}
     rpr = None
     if with_rpr:
@@ -111,13 +110,13 @@ def load_run(run_dir: Path, data_dir: Path, scene_list: SceneList, with_rpr: boo
         recorded = load_checkpoint(rpr_path, "pae_rpr").get("parents")
         if recorded != parent_record(run_dir, "apr", "pae"):
             raise CheckpointError(rpr_path, "was trained from other apr.pt/pae.pt files than those in its run folder")
-        rpr = load_rpr(rpr_path)
+        rpr = load_model(rpr_path, "pae_rpr")
         checkpoints["pae.pt"] = recorded["pae"]["sha256"]
         checkpoints["rpr.pt"] = file_sha256(rpr_path)
     config = apr_ckpt["train_config"]
     image = dict(config["image"])
     image["jitter"] = ColorJitterConfig(**image["jitter"])
-    return LoadedRun(load_apr(apr_path), rpr, ImageConfig(**image), config["subset"], int(config["seed"]),
+    return LoadedRun(load_model(apr_path, "apr"), rpr, ImageConfig(**image), config["subset"], int(config["seed"]),
                      int(config["eval_batch_size"]), checkpoints)
 
 

@@ -3,7 +3,7 @@
 - ``eval RUN_DIR --data DIR``: per-frame CSV and summary JSON of a trained run (training.evaluate_run).
 - ``reproduce --data DIR --out OUT``: the paper's tables and figure from the project's own runs
   (training.reproduce), resumable; ``--report-only`` rewrites the report from existing results
-  without torch (training.paper_report).
+  without torch (larpose.report).
 """
 
 from __future__ import annotations
@@ -14,10 +14,8 @@ from pathlib import Path
 
 from larpose.argtypes import integer_at_least
 from larpose.errors import MissingExtraError
+from training.names import PROFILE_NAMES, SELECTIONS
 
-PROFILE_NAMES = ("smoke", "cpu", "paper")
-SELECTIONS = ("table1", "table2", "table3", "table4", "figure", "ablations", "runtime")
-"""Mirrors training.reproduce.SELECTIONS (that module imports torch)."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -84,7 +82,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     if importlib.util.find_spec("matplotlib") is None:
         raise MissingExtraError("synth", "matplotlib")
     if args.report_only:
-        from training.paper_report import write_report
+        from larpose.report.reproduction import write_report
 
         print(write_report(args.out))
         return 0

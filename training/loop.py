@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
-import hashlib
 import logging
 import math
 import time
@@ -29,9 +28,9 @@ from tqdm import tqdm
 from larpose.data.scene_list import SceneList
 from larpose.errors import CheckpointError
 from larpose.fsio import atomic_write_json
+from larpose.provenance import dataset_labels_hash, file_sha256
 from training.checkpoint import (
     check_same_dataset,
-    dataset_hash,
     dataset_info,
     load_checkpoint,
     save_checkpoint,
@@ -200,14 +199,6 @@ def train_config(profile: Profile, stage: str, subset: float | None) -> dict[str
     }
 
 
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def parent_record(run_dir: Path, *stages: str, data_dir: Path | None = None,
                   scene_list: SceneList | None = None) -> dict[str, dict[str, str]]:
     """{stage: {"file": name in run_dir, "sha256": ...}} of the finished checkpoints a stage builds on;
@@ -218,7 +209,7 @@ def parent_record(run_dir: Path, *stages: str, data_dir: Path | None = None,
         if not path.is_file():
             raise CheckpointError(path, f"missing: train the {stage} stage first (larpose train {stage})")
         if data_dir is not None and scene_list is not None:
-            check_same_dataset(load_checkpoint(path), path, list(scene_list.names), dataset_hash(data_dir))
+            check_same_dataset(load_checkpoint(path), path, list(scene_list.names), dataset_labels_hash(data_dir))
         out[stage] = {"file": path.name, "sha256": file_sha256(path)}
     return out
 
@@ -254,7 +245,7 @@ def existing_final(run_dir: Path, name: str, overwrite: bool, config: dict[str, 
     if ckpt["train_config"] != config:
         raise CheckpointError(final, "was trained with another configuration (profile, seed, subset or stage "
                                      "settings); pass --overwrite to retrain")
-    if ckpt["dataset"]["hash"] != dataset_hash(data_dir):
+    if ckpt["dataset"]["hash"] != dataset_labels_hash(data_dir):
         raise CheckpointError(final, f"was trained on another dataset than {data_dir}; pass --overwrite to retrain")
     if parents and ckpt.get("parents") != parent_record(run_dir, *parents):
         raise CheckpointError(final, f"was trained from other {'/'.join(parents)} checkpoints; "

@@ -6,7 +6,7 @@ fraction and a seed, the stages trained, and the run whose checkpoints it starts
 experiment is one run folder OUT/runs/<name>/ holding its checkpoints, ``eval/`` (``larpose eval``)
 and ``results.json``; an experiment whose results.json exists is skipped (unless ``overwrite``, or
 the checkpoints it reused have changed since), and an interrupted stage resumes from its last
-epoch. The report (``training.paper_report``) is written from those files alone, so it can be
+epoch. The report (``larpose.report``) is written from those files alone, so it can be
 regenerated without training (``--report-only``).
 
 - Table 1: image-based vs PAE-based RPR (Lite0), retrieval of the nearest training pose (baselines).
@@ -30,32 +30,31 @@ import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
-from larpose.fsio import atomic_write_json
+from larpose.fsio import atomic_write_json, read_json
 from larpose.data.index import load_split
 from larpose.data.scene_list import SceneList
-from training import evaluate_run, paper_report, runtime, train_apr, train_baselines, train_pae, train_rpr
+from larpose.report.reproduction import write_report
+from larpose.report.results import INVOCATIONS_NAME, RESULTS_NAME, RUNS_DIR, RUNTIME_NAME
+from training import evaluate_run, runtime, train_apr, train_baselines, train_pae, train_rpr
 from training.checkpoint import dataset_info, versions
 from training.evaluate import headline
-from training.loop import file_sha256
+from larpose.provenance import file_sha256, utc_now
+from training.names import SELECTIONS
 from training.profiles import Profile, get_profile
 
 log = logging.getLogger(__name__)
 
-RESULTS_NAME = "results.json"
-INVOCATIONS_NAME = "invocations.json"
 BASE = "frac100-s0"
 """The 100 % run, seed 0: Tables 3, the figure and the runtime use it; other runs start from it."""
 FRACTIONS = (1.0, 0.7, 0.5, 0.3)
 LAYERS = (2, 4, 6, 8)
 SECTIONS = ("table1", "table2", "table3", "table4", "figure", "encoder", "pairs", "pae_input", "runtime")
 """Report sections; `--only` also takes "ablations" = encoder, pairs and pae_input."""
-SELECTIONS = ("table1", "table2", "table3", "table4", "figure", "ablations", "runtime")
 STAGES = {"apr": train_apr, "pae": train_pae, "rpr": train_rpr, "baselines": train_baselines}
 STAGE_METRICS = {"apr": ("apr",), "pae": ("pae",), "rpr": ("rpr",), "baselines": ("image_rpr", "concat_pae_rpr")}
 """Stage -> the <name>_metrics.json files it writes."""
@@ -192,9 +191,6 @@ def _expand(selection: str) -> tuple[str, ...]:
     return (selection,)
 
 
-def _utc_now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
 
 def _link_or_copy(src: Path, dst: Path) -> None:
     """Hard link (checkpoints are only ever replaced by rename, never edited), else copy."""
@@ -232,7 +228,7 @@ def prepare_run_dir(experiment: Experiment, run_dir: Path, runs_dir: Path) -> di
 
 def _stage_summary(run_dir: Path, name: str) -> dict[str, Any]:
     """The figures of one stage's <name>_metrics.json that the report uses."""
-    metrics = paper_report.read_json(run_dir / f"{name}_metrics.json")
+    metrics = read_json(run_dir / f"{name}_metrics.json")
     history = metrics.get("train_history", [])
     summary = {
         "seconds": metrics.get("stage_seconds"),
@@ -254,7 +250,7 @@ def is_done(experiment: Experiment, runs_dir: Path, profile: Profile | None = No
     path = runs_dir / experiment.name / RESULTS_NAME
     if not path.is_file():
         return False
-    results = paper_report.read_json(path)
+    results = read_json(path)
     if profile is not None and results["profile_config"] != json.loads(json.dumps(dataclasses.asdict(profile))):
         log.warning("%s: %s was produced with another %r recipe than the current one; pass --overwrite to redo it",
                     experiment.name, path, profile.name)
@@ -281,7 +277,7 @@ def run_experiment(experiment: Experiment, base: Profile, data_dir: Path, runs_d
         log.info("%s: %s exists, skipping (pass --overwrite to redo)", experiment.name, results_path)
         return results_path
     results_path.unlink(missing_ok=True)
-    started, start = _utc_now(), time.perf_counter()
+    started, start = utc_now(), time.perf_counter()
     reused = prepare_run_dir(experiment, run_dir, runs_dir) if experiment.reuse else {}
     run_dir.mkdir(parents=True, exist_ok=True)
     for stage in experiment.train:
@@ -298,16 +294,16 @@ def run_experiment(experiment: Experiment, base: Profile, data_dir: Path, runs_d
         "stages": stages,
     }
     if "baselines" in experiment.train:
-        results["baselines"] = paper_report.read_json(run_dir / train_baselines.METRICS_FILE)["test"]
+        results["baselines"] = read_json(run_dir / train_baselines.METRICS_FILE)["test"]
     if experiment.evaluate:
         summary_path = evaluate_run.main(run_dir, data_dir, iterations=iterations, threads=profile.num_threads)
-        summary = paper_report.read_json(summary_path)
+        summary = read_json(summary_path)
         results["eval"] = {"summary": str(summary_path.relative_to(run_dir)),
                            "frames_csv": str((summary_path.parent / summary["frames_csv"]).relative_to(run_dir)),
                            "seconds": summary["seconds"],
                            "iterations": iterations, "methods": summary["methods"],
                            "scene_accuracy": summary["scene_accuracy"]}
-    results["finished_utc"] = _utc_now()
+    results["finished_utc"] = utc_now()
     results["wall_seconds"] = time.perf_counter() - start
     return atomic_write_json(results_path, results)
 
@@ -333,7 +329,7 @@ def command_line(data_dir: Path, out_dir: Path, profile: str, only: Sequence[str
 def record_invocation(path: Path, invocation: dict[str, Any]) -> Path:
     """Add `invocation` to the history in `path`, or update the entry with its command and start time.
     The file is read afresh each time: several ``larpose reproduce`` may share one runs folder."""
-    history = paper_report.read_json(path) if path.is_file() else []
+    history = read_json(path) if path.is_file() else []
     key = (invocation["command"], invocation["started_utc"])
     keys = [(entry.get("command"), entry.get("started_utc")) for entry in history]
     if key in keys:
@@ -350,7 +346,7 @@ def main(data_dir: str | Path, out_dir: str | Path, *, profile: str = "cpu", onl
     `runs`), measure the runtime, write the report; returns OUT/paper-reproduction.md."""
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     bundle = Path(bundle) if bundle is not None else None
-    runs_dir = out_dir / "runs"
+    runs_dir = out_dir / RUNS_DIR
     command = command_line(data_dir, out_dir, profile, only, seeds, iterations, overwrite, bundle, runs)
     base_profile = get_profile(profile)
     plan, chosen = select(experiments(base_profile, seeds), only, runs)
@@ -359,7 +355,7 @@ def main(data_dir: str | Path, out_dir: str | Path, *, profile: str = "cpu", onl
                   "dataset": dataset_overview(data_dir), "versions": versions(),
                   "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                               "torch_threads": base_profile.num_threads},
-                  "started_utc": _utc_now()}
+                  "started_utc": utc_now()}
     start = time.perf_counter()
     history_path = runs_dir / INVOCATIONS_NAME
     record_invocation(history_path, invocation)
@@ -368,9 +364,9 @@ def main(data_dir: str | Path, out_dir: str | Path, *, profile: str = "cpu", onl
                        iterations=iterations, command=command)
     if (not only and not runs) or (only and "runtime" in only):
         base = next(e for e in plan if e.name == BASE)
-        runtime.main(runs_dir / BASE, data_dir, out_dir / runtime.RESULTS_NAME, profile=profile_for(base, base_profile),
+        runtime.main(runs_dir / BASE, data_dir, out_dir / RUNTIME_NAME, profile=profile_for(base, base_profile),
                      bundle=bundle, bundle_out=out_dir / "bundle",
                      overwrite=overwrite)
-    invocation.update(finished_utc=_utc_now(), wall_seconds=time.perf_counter() - start)
+    invocation.update(finished_utc=utc_now(), wall_seconds=time.perf_counter() - start)
     record_invocation(history_path, invocation)
-    return paper_report.write_report(out_dir)
+    return write_report(out_dir)

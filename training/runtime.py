@@ -5,8 +5,8 @@
   the optimizer state), and the ONNX graph sizes of the run's bundle.
 - Latency at batch 1 on this machine's CPU with the profile's thread count: the APR forward, the
   query's image latents ("paper" mode only; "shared" reuses the APR's) and one refine step, in
-  torch and, with a bundle, in onnxruntime (each graph alone; the service's own benchmark route
-  times the whole request).
+  torch and, with a bundle, in onnxruntime with the service's session options (each graph alone;
+  the service's own benchmark route times the whole request).
 
 The bundle is `bundle` if given, else RUN_DIR exported by ``larpose export`` (run as a command, so
 training never imports the exporter) into `bundle_out`. Writes one JSON atomically; kept while
@@ -27,22 +27,20 @@ from typing import Any
 import numpy as np
 import torch
 
-from larpose.bundle import load_manifest
-from larpose.fsio import atomic_write_json
+from larpose.bundle import MEMORY, graph_io, load_manifest
+from larpose.fsio import atomic_write_json, read_json
 from larpose.preprocess import preprocess_image
-from training.checkpoint import load_checkpoint
+from larpose.provenance import file_sha256
+from larpose.sessions import cpu_session
+from training.checkpoint import load_checkpoint, load_model
 from training.datasets import FrameImages, load_dataset
 from training.evaluate import query_latents
-from training.loop import file_sha256, torch_threads
-from training.paper_report import read_json
+from training.loop import torch_threads
 from training.profiles import Profile
-from training.train_apr import load_apr
-from training.train_rpr import load_rpr
 from training.transforms import load_rgb
 
 log = logging.getLogger(__name__)
 
-RESULTS_NAME = "runtime.json"
 CHECKPOINTS = ("apr.pt", "pae.pt", "rpr.pt")
 EXPORT_TIMEOUT_S = 3600
 
@@ -88,7 +86,7 @@ def model_sizes(run_dir: Path) -> dict[str, Any]:
 @torch.no_grad()
 def torch_latency(run_dir: Path, data_dir: Path, profile: Profile, repeats: int, warmup: int) -> dict[str, Any]:
     """Batch-1 latencies of the APR, the query latents ("paper" mode) and one refine step."""
-    apr, rpr = load_apr(run_dir / "apr.pt"), load_rpr(run_dir / "rpr.pt")
+    apr, rpr = load_model(run_dir / "apr.pt", "apr"), load_model(run_dir / "rpr.pt", "pae_rpr")
     _, _, test = load_dataset(data_dir)
     image = FrameImages(data_dir, test.labels, profile.image).test_batch(np.array([0]))
     with torch_threads(profile.num_threads):
@@ -120,23 +118,17 @@ def export_bundle(run_dir: Path, bundle_dir: Path) -> tuple[Path | None, str | N
 
 def onnx_figures(bundle_dir: Path, threads: int, repeats: int, warmup: int) -> dict[str, Any]:
     """Graph file sizes and batch-1 onnxruntime latencies of each graph of a bundle."""
-    import onnxruntime as ort
-
     manifest = load_manifest(bundle_dir, verify=True)
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    sessions = {name: ort.InferenceSession(str(bundle_dir / spec.file), sess_options=options,
-                                           providers=["CPUExecutionProvider"])
-                for name, spec in manifest.graphs.items()}
+    sessions = {name: cpu_session(bundle_dir / spec.file, threads) for name, spec in manifest.graphs.items()}
     sample = manifest.samples[0]
     image = preprocess_image(load_rgb(bundle_dir / sample.file), manifest.preprocess)[None]
-    scene_logp, pose_all, latent_x_all, latent_q_all = sessions["apr"].run(
-        ["scene_logp", "pose_all", "latent_x_all", "latent_q_all"], {"image": image})
+    apr_outputs = list(graph_io(manifest.visual_encoder)["apr"][1])
+    scene_logp, pose_all, latent_x_all, latent_q_all, *memory = sessions["apr"].run(apr_outputs, {"image": image})
     scene = int(np.argmax(scene_logp[0]))
     feeds = {"latent_x": np.ascontiguousarray(latent_x_all[:, scene]),
              "latent_q": np.ascontiguousarray(latent_q_all[:, scene]),
              "pose": np.ascontiguousarray(pose_all[:, scene]), "scene": np.array([scene], dtype=np.int64)}
+    feeds |= {MEMORY: memory[0]} if memory else {}
     stages = {"apr": timing_stats_ms(lambda: sessions["apr"].run(None, {"image": image}), repeats, warmup),
               "refine_step": timing_stats_ms(lambda: sessions["refine_step"].run(None, feeds), repeats, warmup)}
     if "image_encoder" in sessions:

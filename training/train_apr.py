@@ -17,9 +17,8 @@ import torch
 
 from larpose.pose import normalize_quat
 from models.losses import CameraPoseLoss, scene_nll_loss
-from models.ms_transformer import MSTransformer, MSTransformerConfig
+from models.ms_transformer import MSTransformer
 from training.apr_cache import compute_apr_latents, write_apr_latents
-from training.checkpoint import load_checkpoint
 from training.datasets import FrameImages, epoch_batches, load_dataset
 from training.evaluate import headline, score
 from training.feature_cache import backbone_features, batch_maps, epoch_views
@@ -28,15 +27,6 @@ from training.profiles import Profile
 
 log = logging.getLogger(__name__)
 NAME = "apr"
-
-
-def load_apr(path: Path) -> MSTransformer:
-    """The APR of a finished checkpoint, in eval mode, without loading ImageNet weights first."""
-    ckpt = load_checkpoint(path, "apr")
-    config = MSTransformerConfig(**dict(ckpt["model_config"], pretrained_backbone=False))
-    model = MSTransformer(config)
-    model.load_state_dict(ckpt["state_dict"])
-    return model.eval()
 
 
 def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset: float | None = None,
@@ -50,7 +40,7 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     stage = profile.apr
     scene_list, train, test = load_dataset(data_dir, subset, profile.seed)
     config = stage.model_config(len(scene_list))
-    model = MSTransformer(config)
+    model = MSTransformer.build(config)
     loss = CameraPoseLoss(learnable=True, s_x=stage.s_x, s_q=stage.s_q)
     images = FrameImages(data_dir, train.labels, profile.image, profile.seed)
     poses = torch.from_numpy(train.poses)

@@ -26,7 +26,7 @@ from larpose.fsio import atomic_write_json
 from models.baselines import ConcatPAERPR, ImageRPR
 from models.losses import CameraPoseLoss
 from training.apr_cache import apr_latents
-from training.checkpoint import load_checkpoint
+from training.checkpoint import load_checkpoint, load_model
 from training.datasets import FrameImages, epoch_batches, load_dataset
 from training.evaluate import evaluate_retrieval_rpr, headline, localize_frames, score
 from training.loop import (
@@ -41,8 +41,6 @@ from training.loop import (
 )
 from training.pairs import Pairs, camnet_pairs_file, flip_pairs, load_or_make_camnet_pairs
 from training.profiles import Profile
-from training.train_apr import load_apr
-from training.train_pae import load_pae
 
 log = logging.getLogger(__name__)
 NAMES = ("image_rpr", "concat_pae_rpr")
@@ -60,7 +58,7 @@ def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset:
 def _train_all(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None, overwrite: bool) -> Path:
     stage = profile.baselines
     scene_list, train, test = load_dataset(data_dir, subset, profile.seed)
-    apr = load_apr(run_dir / "apr.pt")
+    apr = load_model(run_dir / "apr.pt", "apr")
     train_images = FrameImages(data_dir, train.labels, profile.image, profile.seed)
     test_images = FrameImages(data_dir, test.labels, profile.image)
     test_rows = np.arange(len(test))
@@ -87,7 +85,7 @@ def _train_all(profile: Profile, data_dir: Path, run_dir: Path, subset: float | 
         torch.manual_seed(profile.seed)
         loss = CameraPoseLoss(learnable=True, s_x=stage.s_x, s_q=stage.s_q)
         if name == "image_rpr":
-            model: nn.Module = ImageRPR(stage.image_rpr)
+            model: nn.Module = ImageRPR.build(stage.image_rpr)
             config = stage.image_rpr
 
             def forward(batch: Pairs, epoch: int, model=model) -> torch.Tensor:
@@ -97,8 +95,8 @@ def _train_all(profile: Profile, data_dir: Path, run_dir: Path, subset: float | 
             def relative(query: torch.Tensor, ref: np.ndarray, scene: np.ndarray, model=model) -> torch.Tensor:
                 return model(query, train_images.test_batch(ref))
         else:
-            pae = frozen(load_pae(run_dir / "pae.pt"))
-            model = ConcatPAERPR(stage.concat_pae_rpr, pae)
+            pae = frozen(load_model(run_dir / "pae.pt", "pae"))
+            model = ConcatPAERPR.build(stage.concat_pae_rpr, pae)
             config = stage.concat_pae_rpr
 
             def forward(batch: Pairs, epoch: int, model=model) -> torch.Tensor:

@@ -19,24 +19,16 @@ import torch
 import torch.nn.functional as F
 
 from models.losses import CameraPoseLoss
-from models.pose_autoencoder import PAEConfig, PoseAutoEncoder
+from models.pose_autoencoder import PoseAutoEncoder
 from training.apr_cache import apr_latents
-from training.checkpoint import load_checkpoint
+from training.checkpoint import load_model
 from training.datasets import epoch_batches, load_dataset
 from training.evaluate import evaluate_pae, headline
 from training.loop import finish_stage, frozen, parent_record, run_epochs, run_stage, stage_header, train_config
 from training.profiles import Profile
-from training.train_apr import load_apr
 
 log = logging.getLogger(__name__)
 NAME = "pae"
-def load_pae(path: Path) -> PoseAutoEncoder:
-    ckpt = load_checkpoint(path, "pae")
-    pae = PoseAutoEncoder(PAEConfig(**ckpt["model_config"]))
-    pae.load_state_dict(ckpt["state_dict"])
-    return pae.eval()
-
-
 def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset: float | None = None,
          overwrite: bool = False) -> Path:
     return run_stage(NAME, profile, data_dir, run_dir, _train, subset=subset, overwrite=overwrite, parents=("apr",))
@@ -48,7 +40,7 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     stage = profile.pae
     scene_list, train, test = load_dataset(data_dir, subset, profile.seed)
     parents = parent_record(run_dir, "apr", data_dir=data_dir, scene_list=scene_list)
-    apr = frozen(load_apr(run_dir / "apr.pt"))
+    apr = frozen(load_model(run_dir / "apr.pt", "apr"))
     cache = {k: torch.from_numpy(v) for k, v in apr_latents(run_dir, "train", apr, data_dir, train, profile).items()}
     config = stage.model_config(len(scene_list), apr.config.d_model)
     torch.manual_seed(profile.seed)

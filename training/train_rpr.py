@@ -26,10 +26,8 @@ import numpy as np
 import torch
 
 from models.losses import CameraPoseLoss
-from models.ms_transformer import MSTransformerConfig
-from models.pae_rpr import PAERPR, PAERPRConfig
-from models.pose_autoencoder import PAEConfig
-from training.checkpoint import load_checkpoint
+from models.pae_rpr import PAERPR
+from training.checkpoint import load_model
 from training.datasets import FrameImages, Split, epoch_batches, load_dataset
 from training.evaluate import headline, localize_frames, score
 from training.loop import finish_stage, frozen, parent_record, run_epochs, run_stage, stage_header, train_config
@@ -44,9 +42,7 @@ from training.pairs import (
     perturbed_pairs,
 )
 from training.profiles import PerturbationConfig, Profile
-from training.train_apr import load_apr
 from training.apr_cache import MEMORY_KEY, apr_latents
-from training.train_pae import load_pae
 
 log = logging.getLogger(__name__)
 NAME = "rpr"
@@ -72,20 +68,6 @@ def perturbation_for(config: PerturbationConfig, latents: dict[str, np.ndarray],
     )
 
 
-def load_rpr(path: Path) -> PAERPR:
-    """The PAE-based RPR of a finished checkpoint, in eval mode."""
-    ckpt = load_checkpoint(path, "pae_rpr")
-    components = ckpt["components"]
-    apr_config = components.get("visual_encoder")
-    rpr = PAERPR.build(
-        PAERPRConfig(**ckpt["model_config"]),
-        PAEConfig(**components["pae"]),
-        MSTransformerConfig(**dict(apr_config, pretrained_backbone=False)) if apr_config else None,
-    )
-    rpr.load_state_dict(ckpt["state_dict"])
-    return rpr.eval()
-
-
 def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset: float | None = None,
          overwrite: bool = False) -> Path:
     return run_stage(NAME, profile, data_dir, run_dir, _train, subset=subset, overwrite=overwrite,
@@ -97,7 +79,7 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     stage = profile.rpr
     scene_list, train, val, test = load_dataset(data_dir, subset, profile.seed, with_val=True)
     parents = parent_record(run_dir, "apr", "pae", data_dir=data_dir, scene_list=scene_list)
-    apr = frozen(load_apr(run_dir / "apr.pt"))
+    apr = frozen(load_model(run_dir / "apr.pt", "apr"))
     tokens = stage.model.uses_memory
     latents = {k: torch.from_numpy(v)
                for k, v in apr_latents(run_dir, "train", apr, data_dir, train, profile, with_memory=tokens).items()}
@@ -122,8 +104,8 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
         log.info("rpr: perturbed pairs with %s", perturbation)
 
     torch.manual_seed(profile.seed)
-    visual_encoder = load_apr(run_dir / "apr.pt") if stage.model.visual_encoder == "paper" else None
-    rpr = PAERPR(stage.model, load_pae(run_dir / "pae.pt"), visual_encoder)
+    visual_encoder = load_model(run_dir / "apr.pt", "apr") if stage.model.visual_encoder == "paper" else None
+    rpr = PAERPR(stage.model, load_model(run_dir / "pae.pt", "pae"), visual_encoder)
     for p in rpr.pae.parameters():
         p.requires_grad_(stage.finetune_pae)
     loss = CameraPoseLoss(learnable=True, s_x=stage.s_x, s_q=stage.s_q)

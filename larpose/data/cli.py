@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from larpose.synth.plan import SPLIT_ORDER, SynthConfig
+
 
 def _resolution(text: str) -> tuple[int, int]:
     try:
@@ -23,16 +25,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="render the offline multi-scene retail benchmark in 7Scenes layout",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
+    defaults = SynthConfig()
     synth.add_argument("--out", type=Path, required=True, help="dataset folder to write")
     synth.add_argument("--scenes", nargs="+", default=None, help="scene names (default: all)")
-    synth.add_argument("--sequences", type=int, nargs=3, default=(32, 2, 2), metavar=("TRAIN", "VAL", "TEST"),
+    synth.add_argument("--sequences", type=int, nargs=3, metavar=("TRAIN", "VAL", "TEST"),
+                       default=tuple(defaults.sequence_count(s) for s in SPLIT_ORDER),
                        help="train, validation and test walks per scene")
-    synth.add_argument("--frames", type=int, default=250, help="frames per walk (2 cm apart)")
-    synth.add_argument("--strides", type=int, nargs=3, default=(8, 2, 1), metavar=("TRAIN", "VAL", "TEST"),
+    synth.add_argument("--frames", type=int, default=defaults.frames_per_sequence, help="frames per walk (2 cm apart)")
+    synth.add_argument("--strides", type=int, nargs=3, metavar=("TRAIN", "VAL", "TEST"),
+                       default=tuple(defaults.stride(s) for s in SPLIT_ORDER),
                        help="render every N-th frame of each split's walks")
-    synth.add_argument("--resolution", type=_resolution, default=(320, 240), help="WIDTHxHEIGHT")
-    synth.add_argument("--seed", type=int, default=0, help="trajectory seed (scenes are fixed by definition)")
-    synth.add_argument("--splits", choices=("train", "val", "test", "all"), default="all",
+    synth.add_argument("--resolution", type=_resolution, default=(defaults.width, defaults.height), help="WIDTHxHEIGHT")
+    synth.add_argument("--seed", type=int, default=defaults.seed,
+                       help="trajectory seed (scenes are fixed by definition)")
+    synth.add_argument("--splits", choices=(*SPLIT_ORDER, "all"), default=defaults.splits,
                        help="which splits to render; --splits test --seed N makes held-out data")
     synth.add_argument("--overwrite", action="store_true", help="replace an existing folder")
     synth.set_defaults(handler=_synth)
@@ -70,7 +76,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from larpose.synth.render import SynthConfig, main
+    from larpose.synth.render import main
 
     config = SynthConfig(
         scenes=tuple(args.scenes) if args.scenes else None,

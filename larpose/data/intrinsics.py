@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from larpose.data.json_file import read_json
+from larpose.data.json_file import read_dataset_json
 from larpose.errors import DatasetFormatError
 from larpose.fsio import atomic_write_json
 
@@ -49,6 +49,16 @@ class Intrinsics:
                 raise ValueError(f"{name} must be positive, got {value!r}")
             object.__setattr__(self, name, value)
 
+    def rays_cam(self) -> np.ndarray:
+        """(H, W, 3) float32 camera-frame ray directions through pixel centres, z = 1."""
+        u = (np.arange(self.width, dtype=np.float32) - np.float32(self.cx)) / np.float32(self.fx)
+        v = (np.arange(self.height, dtype=np.float32) - np.float32(self.cy)) / np.float32(self.fy)
+        rays = np.empty((self.height, self.width, 3), dtype=np.float32)
+        rays[:, :, 0] = u[None, :]
+        rays[:, :, 1] = v[:, None]
+        rays[:, :, 2] = 1.0
+        return rays
+
     def K(self) -> np.ndarray:
         """(3, 3) float64 camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (pixels)."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
@@ -73,7 +83,7 @@ class Intrinsics:
     @classmethod
     def read(cls, path: str | Path) -> Intrinsics:
         path = Path(path)
-        obj = read_json(path, "intrinsics")
+        obj = read_dataset_json(path, "intrinsics")
         names = [f.name for f in fields(cls)]
         if not isinstance(obj, dict):
             raise DatasetFormatError(path, f"expected a JSON object with keys {names}")

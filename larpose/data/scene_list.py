@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from larpose.data.json_file import read_json
+from larpose.data.json_file import read_dataset_json
 from larpose.errors import DatasetFormatError
 from larpose.fsio import atomic_write_json
 
@@ -51,7 +51,7 @@ class SceneList:
     @classmethod
     def read(cls, path: str | Path) -> SceneList:
         path = Path(path)
-        obj = read_json(path, "scene list")
+        obj = read_dataset_json(path, "scene list")
         if not isinstance(obj, dict) or set(obj) != {"scenes"}:
             raise DatasetFormatError(path, 'expected an object {"scenes": [names...]} and no other keys')
         names = obj["scenes"]

@@ -7,17 +7,14 @@ from __future__ import annotations
 
 import io
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 from PIL import Image
 
 from larpose.errors import MissingExtraError
 from larpose.fsio import atomic_write_bytes
+from larpose.synth.plan import SequencePlan, SynthConfig
 from larpose.synth.scenes import Scene, get_scene
-
-if TYPE_CHECKING:
-    from larpose.synth.render import SequencePlan, SynthConfig
 
 SAMPLE_FRAMES = 8
 ARROW_EVERY = 25

@@ -5,17 +5,18 @@ each box is tested only on the pixel rectangle its projection can cover (its cor
 near-plane crossings projected), so small or off-screen boxes cost almost nothing.
 
 Camera convention (OpenCV / 7Scenes): x right, y down, z forward; ``world_from_cam`` maps camera
-coordinates to world coordinates. Rays of an image have camera-frame direction
-((u - cx) / fx, (v - cy) / fy, 1), so the ray parameter of a hit is its z-depth.
+coordinates to world coordinates. The camera is a ``larpose.data.intrinsics.Intrinsics``; the rays
+of an image have camera-frame direction ((u - cx) / fx, (v - cy) / fy, 1) (``Intrinsics.rays_cam``),
+so the ray parameter of a hit is its z-depth.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
 
 import numpy as np
 
+from larpose.data.intrinsics import Intrinsics
 from larpose.synth.scenes import FACES, Scene
 
 OUTWARD_NORMALS = np.array(
@@ -30,28 +31,6 @@ _BOX_EDGES = np.array(
     [[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7], [0, 4], [1, 5], [2, 6], [3, 7]]
 )
 """The 12 edges of a box between corners indexed by bits (x, y, z) = (i & 1, i >> 1 & 1, i >> 2 & 1)."""
-
-
-@dataclass(frozen=True)
-class PinholeCamera:
-    """Image size (px) and pinhole intrinsics (px); pixel (u, v) has its centre at (u, v)."""
-
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-    def rays_cam(self) -> np.ndarray:
-        """(H, W, 3) float32 camera-frame ray directions through pixel centres, z = 1."""
-        u = (np.arange(self.width, dtype=np.float32) - np.float32(self.cx)) / np.float32(self.fx)
-        v = (np.arange(self.height, dtype=np.float32) - np.float32(self.cy)) / np.float32(self.fy)
-        rays = np.empty((self.height, self.width, 3), dtype=np.float32)
-        rays[:, :, 0] = u[None, :]
-        rays[:, :, 1] = v[:, None]
-        rays[:, :, 2] = 1.0
-        return rays
 
 
 def _safe_inverse(d: np.ndarray) -> np.ndarray:
@@ -110,7 +89,7 @@ class SceneGeometry:
             _box_update(rel_lo, rel_hi, inv, t, face, 6 * (b + 1))
         return t, face
 
-    def cast_image(self, world_from_cam: np.ndarray, camera: PinholeCamera, rays_cam: np.ndarray) -> tuple[np.ndarray, ...]:
+    def cast_image(self, world_from_cam: np.ndarray, camera: Intrinsics, rays_cam: np.ndarray) -> tuple[np.ndarray, ...]:
         """Ray-cast one image from a camera inside the room.
 
         world_from_cam: (4, 4). rays_cam: (H, W, 3) from camera.rays_cam().
@@ -149,7 +128,7 @@ class SceneGeometry:
                 face = np.where(closer, face_k, face)
         return best, face
 
-    def _box_rects(self, world_from_cam: np.ndarray, camera: PinholeCamera) -> np.ndarray:
+    def _box_rects(self, world_from_cam: np.ndarray, camera: Intrinsics) -> np.ndarray:
         """(B, 4) int pixel windows (v0, v1, u0, u1), end exclusive, that can see each box."""
         if self.num_boxes == 0:
             return np.zeros((0, 4), dtype=np.int64)

@@ -78,10 +78,8 @@ def test_http_section(report):
     assert [lv["concurrency"] for lv in http["levels"]] == [1, 2]
     for level in http["levels"]:
         assert level["requests"] <= TINY.max_requests
-        transport = level["other_errors"].get("transport", 0)
-        assert level["ok"] + level["overloaded_503"] + sum(level["other_errors"].values()) == level["requests"] \
-            or transport > 0
         assert level["other_errors"] == {}
+        assert level["ok"] + level["overloaded_503"] == level["requests"]
     first = http["levels"][0]
     assert first["ok"] >= 1 and first["overloaded_503"] == 0  # one client never fills the gate
     for key in ("latency", "server_total", "decode", "outside_pipeline"):
@@ -127,9 +125,9 @@ def test_targets_and_files(report):
     out, results = report
     targets = results["targets"]
     assert [t["id"] for t in targets] == [t.id for t in TARGETS]
-    for target in targets:
-        assert target["met"] in (True, False)  # everything was measured here
-        assert math.isfinite(target["measured"]) and target["explanation"]
+    for target, spec in zip(targets, TARGETS):
+        assert math.isfinite(target["measured"]) and target["explanation"]  # everything was measured here
+        assert target["met"] == spec.met(target["measured"])
     markdown = (out / "bench.md").read_text()
     assert "## Targets" in markdown and results["bundle"]["bundle_id"] in markdown
     for target in targets:

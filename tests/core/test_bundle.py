@@ -12,14 +12,15 @@ from larpose.bundle import (
     BundleManifest,
     Preprocess,
     Sample,
+    TENSORS,
     TensorSpec,
     bundle_id_for,
     graph_spec,
     load_manifest,
-    sha256_file,
     write_bundle,
 )
 from larpose.errors import BundleError, ChecksumMismatch
+from larpose.provenance import file_sha256
 
 
 def _build(tmp: Path, payload: bytes = b"apr-graph") -> BundleManifest:
@@ -28,8 +29,11 @@ def _build(tmp: Path, payload: bytes = b"apr-graph") -> BundleManifest:
     (tmp / "weights.bin").write_bytes(b"\x00" * 10)
     (tmp / "samples").mkdir()
     (tmp / "samples" / "a-000.png").write_bytes(b"png")
-    def specs(names):  # shapes do not matter to the manifest checks
-        return [TensorSpec(name=n, dtype="int64" if n == "scene" else "float32", shape=["batch"]) for n in names]
+    sizes = {"S": 2, "H": 8, "W": 8, "D": 4, "M": 5}
+
+    def specs(names):  # the contract's dtype and shape, its symbols resolved
+        return [TensorSpec(name=n, dtype=TENSORS[n][0], shape=[sizes.get(d, d) for d in TENSORS[n][1]])
+                for n in names]
 
     graphs = {
         "apr": graph_spec(tmp, "apr.onnx", *map(specs, GRAPH_IO["apr"]), data_files=["weights.bin"]),
@@ -62,19 +66,12 @@ def test_round_trip(bundle: Path):
     manifest = load_manifest(bundle)
     assert manifest.scenes == ["a", "b"]
     assert manifest.scene_id("b") == 1
-    assert manifest.graphs["apr"].sha256 == sha256_file(bundle / "apr.onnx")
+    assert manifest.graphs["apr"].sha256 == file_sha256(bundle / "apr.onnx")
     assert manifest.graphs["apr"].data_files[0].file == "weights.bin"
     assert manifest.graphs["refine_step"].output_names() == ["refined_pose", "rel_pose"]
     assert manifest.preprocess.mean == (0.5, 0.5, 0.5)
     assert manifest.files() == ["apr.onnx", "weights.bin", "refine_step.onnx", "samples/a-000.png"]
     assert sorted(p.name for p in bundle.parent.iterdir()) == ["bundle"]  # no temporary left
-
-
-def test_sha256_file_known_digest(tmp_path: Path):
-    (tmp_path / "f").write_bytes(b"abc")
-    assert sha256_file(tmp_path / "f", chunk_bytes=2) == (
-        "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
-    )
 
 
 def test_bundle_id_depends_on_graph_digests(tmp_path: Path):
@@ -119,6 +116,11 @@ def test_rejects_invalid_json(bundle: Path):
         (lambda m: m["graphs"]["apr"].update(sha256="XYZ"), "not a lowercase hex sha256"),
         (lambda m: m["preprocess"].update(crop_size=11), "crop_size 11 exceeds resize_shorter 10"),
         (lambda m: m["graphs"]["refine_step"]["outputs"][0].update(name="pose"), "the contract names inputs"),
+        (lambda m: m["graphs"]["apr"]["outputs"][0].update(shape=["batch", 3]), "'scene_logp' is float32 ['batch', 3]"),
+        (lambda m: m["graphs"]["apr"]["inputs"][0].update(shape=["batch", 3, 8, 9]), "says float32 [batch, 3, H, W]"),
+        (lambda m: m["graphs"]["refine_step"]["inputs"][3].update(dtype="float32"), "'scene' is float32"),
+        (lambda m: m["graphs"]["refine_step"]["inputs"][0].update(shape=["batch", 5]), "with S=2, H=8, W=8, D=4"),
+        (lambda m: m["graphs"]["refine_step"]["inputs"][2].update(shape=[1, 7]), "'pose' is float32 [1, 7]"),
     ],
 )
 def test_rejects_invalid_manifest(bundle: Path, edit, message):
@@ -147,7 +149,7 @@ def test_rejects_checksum_mismatch(bundle: Path, file: str):
     with pytest.raises(ChecksumMismatch) as info:
         load_manifest(bundle)
     assert info.value.path == bundle / file
-    assert sha256_file(bundle / file) in str(info.value)
+    assert file_sha256(bundle / file) in str(info.value)
 
 
 def test_write_bundle_failure_keeps_existing(bundle: Path):

@@ -35,6 +35,6 @@ def build_sevenscenes(root: Path, size=(640, 480), layout=TINY_LAYOUT, seed=7) -
 
 
 @pytest.fixture
-def tiny_dataset(tmp_path) -> tuple[Path, dict[str, np.ndarray]]:
+def tiny_sevenscenes(tmp_path) -> tuple[Path, dict[str, np.ndarray]]:
     root = tmp_path / "tiny7"
     return root, build_sevenscenes(root)

@@ -18,8 +18,8 @@ from larpose.pose import rotmat_to_quat
 from .conftest import build_sevenscenes
 
 
-def test_index_writes_both_splits_of_all_scenes(tiny_dataset):
-    root, poses = tiny_dataset
+def test_index_writes_both_splits_of_all_scenes(tiny_sevenscenes):
+    root, poses = tiny_sevenscenes
     assert main(root) == root / "labels"
     assert sorted(p.name for p in (root / "labels").iterdir()) == ["test.csv", "train.csv"]
     train, test = load_split(root, "train"), load_split(root, "test")
@@ -44,8 +44,8 @@ def test_index_writes_both_splits_of_all_scenes(tiny_dataset):
     np.testing.assert_array_equal(test.scene_ids(SceneList.for_dataset(root)), [0, 0, 1, 1])
 
 
-def test_index_keeps_an_existing_scene_list(tiny_dataset):
-    root, _ = tiny_dataset
+def test_index_keeps_an_existing_scene_list(tiny_sevenscenes):
+    root, _ = tiny_sevenscenes
     SceneList(("fire", "chess")).write(root / "scenes.json")
     main(root)
     scenes = SceneList.for_dataset(root)
@@ -55,16 +55,16 @@ def test_index_keeps_an_existing_scene_list(tiny_dataset):
     np.testing.assert_array_equal(train.scene_ids(scenes), [0, 0, 1, 1, 1, 1])
 
 
-def test_index_rerun_with_same_labels_is_a_no_op(tiny_dataset):
-    root, _ = tiny_dataset
+def test_index_rerun_with_same_labels_is_a_no_op(tiny_sevenscenes):
+    root, _ = tiny_sevenscenes
     main(root)
     before = (root / "labels" / "train.csv").stat().st_mtime_ns
     assert main(root) == root / "labels"
     assert (root / "labels" / "train.csv").stat().st_mtime_ns == before
 
 
-def test_index_refuses_to_replace_other_labels_without_overwrite(tiny_dataset):
-    root, poses = tiny_dataset
+def test_index_refuses_to_replace_other_labels_without_overwrite(tiny_sevenscenes):
+    root, poses = tiny_sevenscenes
     main(root)
     pose_path = root / "fire/seq-02/frame-000001.pose.txt"
     moved = poses["fire/seq-02/frame-000001.color.png"].copy()
@@ -97,16 +97,16 @@ def test_rejects_missing_intrinsics_for_non_7scenes_sizes(tmp_path):
     assert not (root / "labels").exists() and not (root / "scenes.json").exists()
 
 
-def test_rejects_image_of_another_size(tiny_dataset):
-    root, _ = tiny_dataset
+def test_rejects_image_of_another_size(tiny_sevenscenes):
+    root, _ = tiny_sevenscenes
     Image.new("RGB", (320, 240)).save(root / "fire/seq-01/frame-000001.color.png")
     with pytest.raises(DatasetFormatError, match="320x240, the intrinsics say 640x480") as err:
         main(root)
     assert err.value.path == root / "fire/seq-01/frame-000001.color.png"
 
 
-def test_rejects_missing_pose_file_and_writes_nothing(tiny_dataset):
-    root, _ = tiny_dataset
+def test_rejects_missing_pose_file_and_writes_nothing(tiny_sevenscenes):
+    root, _ = tiny_sevenscenes
     (root / "chess/seq-02/frame-000001.pose.txt").unlink()
     with pytest.raises(DatasetFormatError, match="pose file of frame-000001.color.png is missing") as err:
         main(root)
@@ -114,8 +114,8 @@ def test_rejects_missing_pose_file_and_writes_nothing(tiny_dataset):
     assert sorted(p.name for p in root.iterdir()) == ["chess", "fire"]
 
 
-def test_rejects_non_rigid_pose_matrix(tiny_dataset):
-    root, _ = tiny_dataset
+def test_rejects_non_rigid_pose_matrix(tiny_sevenscenes):
+    root, _ = tiny_sevenscenes
     path = root / "fire/seq-02/frame-000000.pose.txt"
     lines = path.read_text().splitlines()
     lines[0] = " ".join(str(2 * float(v)) for v in lines[0].split()[:3]) + " " + lines[0].split()[3]
@@ -126,40 +126,40 @@ def test_rejects_non_rigid_pose_matrix(tiny_dataset):
     assert not (root / "labels").exists()
 
 
-def test_rejects_split_sequence_without_folder(tiny_dataset):
-    root, _ = tiny_dataset
+def test_rejects_split_sequence_without_folder(tiny_sevenscenes):
+    root, _ = tiny_sevenscenes
     (root / "chess/TrainSplit.txt").write_text("sequence1\n\nsequence4\n")
     with pytest.raises(DatasetFormatError, match="names sequence 4") as err:
         main(root)
     assert (err.value.path, err.value.line) == (root / "chess/TrainSplit.txt", 3)
 
 
-def test_rejects_sequence_in_both_splits(tiny_dataset):
-    root, _ = tiny_dataset
+def test_rejects_sequence_in_both_splits(tiny_sevenscenes):
+    root, _ = tiny_sevenscenes
     (root / "chess/TestSplit.txt").write_text("sequence3\nsequence2\n")
     with pytest.raises(DatasetFormatError, match="sequence 2 is also in TrainSplit.txt") as err:
         main(root)
     assert (err.value.path, err.value.line) == (root / "chess/TestSplit.txt", 2)
 
 
-def test_rejects_missing_split_file(tiny_dataset):
-    root, _ = tiny_dataset
+def test_rejects_missing_split_file(tiny_sevenscenes):
+    root, _ = tiny_sevenscenes
     (root / "fire/TestSplit.txt").unlink()
     with pytest.raises(DatasetFormatError, match="split file is missing") as err:
         main(root)
     assert err.value.path == root / "fire/TestSplit.txt"
 
 
-def test_rejects_unknown_scene_folder(tiny_dataset):
-    root, _ = tiny_dataset
+def test_rejects_unknown_scene_folder(tiny_sevenscenes):
+    root, _ = tiny_sevenscenes
     SceneList(("chess",)).write(root / "scenes.json")
     with pytest.raises(DatasetFormatError, match=r"unknown scene folders \['fire'\]") as err:
         main(root)
     assert err.value.path == root / "scenes.json"
 
 
-def test_rejects_listed_scene_without_folder(tiny_dataset):
-    root, _ = tiny_dataset
+def test_rejects_listed_scene_without_folder(tiny_sevenscenes):
+    root, _ = tiny_sevenscenes
     SceneList(("chess", "fire", "heads")).write(root / "scenes.json")
     with pytest.raises(DatasetFormatError, match="listed scene 'heads'") as err:
         main(root)
@@ -175,12 +175,12 @@ def test_rejects_missing_labels_with_a_hint(tmp_path):
     assert len(load_split(tmp_path, "val")) == 0  # optional: absent means empty
 
 
-def test_val_split_file_is_optional_and_indexed_when_present(tiny_dataset, tmp_path):
+def test_val_split_file_is_optional_and_indexed_when_present(tiny_sevenscenes, tmp_path):
     import shutil
 
     from larpose.data.sevenscenes import write_split_file
 
-    root, _ = tiny_dataset
+    root, _ = tiny_sevenscenes
     copy = tmp_path / "copy"
     shutil.copytree(root, copy)
     shutil.rmtree(copy / "labels", ignore_errors=True)
@@ -197,8 +197,8 @@ def test_val_split_file_is_optional_and_indexed_when_present(tiny_dataset, tmp_p
         main(copy, overwrite=True)
 
 
-def test_cli_data_index(tiny_dataset, capsys):
-    root, _ = tiny_dataset
+def test_cli_data_index(tiny_sevenscenes, capsys):
+    root, _ = tiny_sevenscenes
     assert cli_main(["data", "index", str(root)]) == 0
     assert capsys.readouterr().out.strip() == str(root / "labels")
     assert len(load_split(root, "test")) == 4

@@ -93,8 +93,8 @@ def test_rejects_8_bit_depth_png(tmp_path):
     assert err.value.path == path
 
 
-def test_list_frames_and_scenes(tiny_dataset):
-    root, _ = tiny_dataset
+def test_list_frames_and_scenes(tiny_sevenscenes):
+    root, _ = tiny_sevenscenes
     (root / "labels").mkdir()
     assert list_scenes(root) == ["chess", "fire"]
     frames = list_frames(root, "chess", "train")
@@ -105,8 +105,8 @@ def test_list_frames_and_scenes(tiny_dataset):
     assert last.depth_path == root / "chess/seq-02/frame-000001.depth.png"
 
 
-def test_rejects_sequence_without_frames(tiny_dataset):
-    root, _ = tiny_dataset
+def test_rejects_sequence_without_frames(tiny_sevenscenes):
+    root, _ = tiny_sevenscenes
     (root / "fire/seq-03").mkdir()
     (root / "fire/TestSplit.txt").write_text("sequence2\nsequence3\n")
     with pytest.raises(DatasetFormatError, match="has no frame-") as err:

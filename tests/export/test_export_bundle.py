@@ -14,14 +14,15 @@ onnx = pytest.importorskip("onnx")
 
 from export.export_bundle import OPSET, main  # noqa: E402
 from export.quantize import quantize_bundle  # noqa: E402
-from larpose.bundle import BundleManifest, bundle_id_for, load_manifest, sha256_file  # noqa: E402
+from larpose.bundle import BundleManifest, bundle_id_for, load_manifest  # noqa: E402
+from larpose.provenance import dataset_labels_hash, file_sha256  # noqa: E402
 from larpose.data.index import load_split  # noqa: E402
 from larpose.data.scene_list import SceneList  # noqa: E402
 from larpose.errors import BundleError, CheckpointError, ChecksumMismatch, DatasetFormatError  # noqa: E402
 from larpose.metrics import pose_errors  # noqa: E402
 from larpose.scene_map import build_scene_map, load_scene_map  # noqa: E402
 from service.pipeline import Localizer  # noqa: E402
-from training.checkpoint import dataset_hash, load_checkpoint, save_checkpoint  # noqa: E402
+from training.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
 from training.profiles import get_profile  # noqa: E402
 from training.transforms import load_rgb  # noqa: E402
 
@@ -53,7 +54,7 @@ def test_manifest_describes_the_run(pipeline_bundle, pipeline_run, pipeline_data
     assert manifest.preprocess.mean == image.mean and manifest.preprocess.std == image.std
     assert (manifest.opset, manifest.default_iterations, manifest.max_iterations) == (OPSET, 3, 10)
     assert manifest.quantized is False
-    assert manifest.dataset.hash == dataset_hash(pipeline_dataset)
+    assert manifest.dataset.hash == dataset_labels_hash(pipeline_dataset)
     assert manifest.bundle_id == bundle_id_for(manifest.graphs)
 
     s, crop = len(scenes), image.crop
@@ -68,7 +69,7 @@ def test_manifest_describes_the_run(pipeline_bundle, pipeline_run, pipeline_data
     assert [(t.name, t.shape) for t in refine.outputs] == [("refined_pose", ["batch", 7]), ("rel_pose", ["batch", 7])]
     for spec in manifest.graphs.values():
         assert spec.data_files == []  # weights inside the .onnx
-        assert spec.sha256 == sha256_file(pipeline_bundle / spec.file)
+        assert spec.sha256 == file_sha256(pipeline_bundle / spec.file)
         model = onnx.load(str(pipeline_bundle / spec.file))
         assert {o.domain: o.version for o in model.opset_import}[""] == OPSET
 

@@ -25,11 +25,9 @@ from larpose.data.index import load_split  # noqa: E402
 from larpose.metrics import pose_errors  # noqa: E402
 from models import pose_torch  # noqa: E402
 from service.pipeline import Localizer  # noqa: E402
-from training.checkpoint import load_checkpoint  # noqa: E402
+from training.checkpoint import load_checkpoint, load_model  # noqa: E402
 from training.datasets import FrameImages  # noqa: E402
 from training.evaluate import localize_batch  # noqa: E402
-from training.train_apr import load_apr  # noqa: E402
-from training.train_rpr import load_rpr  # noqa: E402
 from training.transforms import ImageConfig, load_rgb  # noqa: E402
 
 ITERATIONS = 3
@@ -56,7 +54,7 @@ def held_out_rows(bundle_dir: Path, data_dir: Path, every: int = 1) -> np.ndarra
 def exported(request, pipeline_dataset):
     run_name, bundle_name = MODES[request.param]
     run_dir, bundle_dir = request.getfixturevalue(run_name), request.getfixturevalue(bundle_name)
-    apr, rpr = load_apr(run_dir / "apr.pt"), load_rpr(run_dir / "rpr.pt")
+    apr, rpr = load_model(run_dir / "apr.pt", "apr"), load_model(run_dir / "rpr.pt", "pae_rpr")
     assert rpr.config.visual_encoder == request.param
     image = ImageConfig(**load_checkpoint(run_dir / "apr.pt")["train_config"]["image"])
     rows = held_out_rows(bundle_dir, pipeline_dataset, every=HELD_OUT_EVERY)

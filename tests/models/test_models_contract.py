@@ -6,6 +6,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+import models  # noqa: E402
 from models import CONFIGS, MODELS, PAERPR, ConcatPAERPR, ImageRPR, MSTransformer, PoseAutoEncoder  # noqa: E402
 from models.ms_transformer import MSTransformerConfig  # noqa: E402
 from models.pose_autoencoder import PAEConfig  # noqa: E402
@@ -79,3 +80,29 @@ def test_model_contract(kind):
     idle = [n for n, p in model.named_parameters() if p.grad is None]
     assert [n for n in idle if not n.startswith(NO_GRAD_EXPECTED.get(kind, ()))] == []
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+COMPONENTS = {"pae_rpr": {"pae": PAEConfig(S), "visual_encoder": TINY_APR}, "concat_pae_rpr": {"pae": PAEConfig(S)}}
+
+
+@pytest.mark.parametrize("kind", sorted(MODELS))
+def test_load_rebuilds_every_kind_from_its_checkpoint_dict(kind):
+    torch.manual_seed(0)
+    model, config, _ = BUILD_AND_RUN[kind]()
+    checkpoint = {"kind": kind, "model_config": dataclasses.asdict(config), "state_dict": model.state_dict(),
+                  "components": {k: dataclasses.asdict(v) for k, v in COMPONENTS.get(kind, {}).items()}}
+    loaded = models.load(checkpoint)
+    assert isinstance(loaded, MODELS[kind]) and not loaded.training
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), model.state_dict().values()))
+    assert getattr(loaded.config, "pretrained_backbone", False) is False  # the weights came from the checkpoint
+
+
+def test_constructors_read_no_weights_and_build_reads_imagenets():
+    config = dataclasses.replace(TINY_APR, pretrained_backbone=True)
+    torch.manual_seed(0)
+    fresh = MSTransformer(config).backbone.state_dict()
+    built = MSTransformer.build(config).backbone.state_dict()
+    torch.manual_seed(0)
+    assert all(torch.equal(a, b) for a, b in zip(fresh.values(), MSTransformer(config).backbone.state_dict().values()))
+    assert not all(torch.equal(fresh[k], built[k]) for k in fresh)
+    assert all(torch.equal(a, b) for a, b in zip(built.values(), MSTransformer.build(config).backbone.state_dict().values()))

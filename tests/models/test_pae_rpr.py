@@ -104,7 +104,8 @@ def test_modes_need_matching_visual_encoder(tiny_apr_config, images):
 
 def test_paper_mode_uses_its_own_ms_transformer(tiny_apr_config, images):
     torch.manual_seed(0)
-    rpr = PAERPR.build(PAERPRConfig(visual_encoder="paper"), PAEConfig(NUM_SCENES), tiny_apr_config).eval()
+    rpr = PAERPR(PAERPRConfig(visual_encoder="paper"), PoseAutoEncoder(PAEConfig(NUM_SCENES)),
+                 MSTransformer(tiny_apr_config)).eval()
     _, _, pose, _ = _inputs(2)
     scene = torch.tensor([1, 2])
     with torch.no_grad():

@@ -1,12 +1,11 @@
-"""Service test fixtures: real ONNX bundles exported from the project's models, and apps over them.
+"""Service test fixtures: real ONNX bundles written by the product's exporter, and apps over them.
 
-``tiny_bundle`` / ``tiny_paper_bundle`` export UNTRAINED, randomly initialised (seeded) models: an
-MS-Transformer APR with one layer per branch and no ImageNet weights, a PAE and a one-layer PAE-RPR,
-64x64 crop, two scenes, with ``torch.onnx.export(dynamo=True)`` into single-file graphs, and write
-them with ``larpose.bundle.write_bundle`` exactly as the bundle contract describes (the "paper"
-bundle reuses the shared one's apr and refine_step graphs and adds an exported image_encoder). Their poses mean
-nothing; the tests check schemas, consistency and errors, never accuracy. The sample images are
-seeded noise with made-up ground truth; the scene map is of made-up training cameras.
+``tiny_bundle`` / ``tiny_paper_bundle`` are ``export.export_bundle.export_models`` of UNTRAINED,
+randomly initialised (seeded) models: an MS-Transformer APR with one layer per branch and no
+ImageNet weights, a PAE and a one-layer PAE-RPR ("shared", or "paper" with its own MS-Transformer),
+64x64 crop, two scenes. Their poses mean nothing; the tests check schemas, consistency and errors,
+never accuracy. The sample images are seeded noise with made-up ground truth; the scene map is of
+made-up training cameras.
 """
 
 from __future__ import annotations
@@ -19,7 +18,6 @@ import socket
 import subprocess
 import sys
 import time
-import warnings
 from collections.abc import AsyncIterator, Iterator
 from contextlib import asynccontextmanager, contextmanager
 from dataclasses import asdict, dataclass
@@ -31,200 +29,66 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from larpose.bundle import (
-    POSE_CONVENTION,
-    BundleManifest,
-    GraphSpec,
-    Preprocess,
-    Sample,
-    TensorSpec,
-    bundle_id_for,
-    graph_spec,
-    load_manifest,
-    write_bundle,
-)
 from larpose.data.labels_csv import LabelTable
-from larpose.scene_map import build_scene_map, write_scene_map
 
 SCENES = ["aisle", "checkout"]
 CROP = 64
 RESIZE_SHORTER = 72
-OPSET = 18
-LATENT = 256
 
 
-def _f32(name: str, *shape: int | str) -> TensorSpec:
-    return TensorSpec(name=name, dtype="float32", shape=list(shape))
-
-
-def _tiny_apr_config():
-    from models.ms_transformer import MSTransformerConfig
-
-    return MSTransformerConfig.cpu(
-        len(SCENES), pretrained_backbone=False, enc_layers_t=1, dec_layers_t=1, enc_layers_rot=1, dec_layers_rot=1,
-        dim_feedforward=64,
-    )
-
-
-def _export_graph(module, args: tuple, dynamic: dict, inputs: list[TensorSpec], outputs: list[TensorSpec],
-                  bundle_dir: Path, name: str) -> GraphSpec:
-    """``torch.onnx.export(dynamo=True)`` of `module` (in eval mode) into ``bundle_dir/<name>.onnx``."""
+def _export_tiny_bundle(out_dir: Path, visual_encoder: str, seed: int) -> Path:
+    """``export_models`` of untrained tiny models in mode `visual_encoder` (see the module docstring)."""
     torch = pytest.importorskip("torch")
-    file = f"{name}.onnx"
-    with torch.no_grad(), warnings.catch_warnings():
-        # The exporter's own notices (one dynamic "batch" name shared by several inputs; a
-        # pytree deprecation raised from copyreg) are not about these models.
-        warnings.filterwarnings("ignore", message="# The axis name", category=UserWarning)
-        warnings.filterwarnings("ignore", message=".*LeafSpec", category=FutureWarning)
-        torch.onnx.export(
-            module.eval(), args, bundle_dir / file, dynamo=True, external_data=False, opset_version=OPSET,
-            input_names=[t.name for t in inputs], output_names=[t.name for t in outputs],
-            dynamic_shapes=dynamic, verbose=False,
-        )
-    return graph_spec(bundle_dir, file, inputs, outputs)
-
-
-def _export_shared_bundle(out_dir: Path) -> Path:
-    torch = pytest.importorskip("torch")
-    from torch import nn
-
-    from models import pose_torch
-    from models.ms_transformer import MSTransformer
+    from export.export_bundle import SampleImage, export_models
+    from larpose.bundle import DatasetInfo
+    from models.ms_transformer import MSTransformer, MSTransformerConfig
     from models.pae_rpr import PAERPR, PAERPRConfig
-    from models.pose_autoencoder import PAEConfig
+    from models.pose_autoencoder import PAEConfig, PoseAutoEncoder
+    from training.transforms import ImageConfig
 
-    torch.manual_seed(0)
-    s = len(SCENES)
-    apr_config = _tiny_apr_config()
-    pae_config = PAEConfig(num_scenes=s)
-    rpr_config = PAERPRConfig(num_layers=1, dim_feedforward=64, visual_encoder="shared")
-    apr = MSTransformer(apr_config)
-    rpr = PAERPR.build(rpr_config, pae_config)
+    torch.manual_seed(seed)
+    apr_config = MSTransformerConfig.cpu(
+        len(SCENES), pretrained_backbone=False, enc_layers_t=1, dec_layers_t=1, enc_layers_rot=1,
+        dec_layers_rot=1, dim_feedforward=64,
+    )
+    pae_config = PAEConfig(num_scenes=len(SCENES))
+    rpr_config = PAERPRConfig(num_layers=1, dim_feedforward=64, visual_encoder=visual_encoder)
+    apr = MSTransformer(apr_config).eval()
+    visual_encoder = MSTransformer(apr_config) if visual_encoder == "paper" else None
+    rpr = PAERPR(rpr_config, PoseAutoEncoder(pae_config), visual_encoder).eval()
 
-    class AprGraph(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.apr = apr
-
-        def forward(self, image):
-            latents = self.apr.encode(image)
-            t, q = pose_torch.split_pose(self.apr.pose_all(latents))
-            return latents.scene_logp, pose_torch.join_pose(t, pose_torch.normalize_quat(q)), \
-                latents.latent_x_all, latents.latent_q_all
-
-    class RefineGraph(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.rpr = rpr
-
-        def forward(self, latent_x, latent_q, pose, scene):
-            return self.rpr.refine_step_with_relative(latent_x, latent_q, pose, scene)
-
-    batch = torch.export.Dim("batch", min=1, max=64)
-
-    def build(tmp: Path) -> BundleManifest:
-        graphs = {
-            "apr": _export_graph(
-                AprGraph(), (torch.randn(2, 3, CROP, CROP),), {"image": {0: batch}},
-                [_f32("image", "batch", 3, CROP, CROP)],
-                [_f32("scene_logp", "batch", s), _f32("pose_all", "batch", s, 7),
-                 _f32("latent_x_all", "batch", s, LATENT), _f32("latent_q_all", "batch", s, LATENT)],
-                tmp, "apr",
-            ),
-            "refine_step": _export_graph(
-                RefineGraph(), (torch.randn(2, LATENT), torch.randn(2, LATENT), torch.randn(2, 7), torch.tensor([0, 1])),
-                {"latent_x": {0: batch}, "latent_q": {0: batch}, "pose": {0: batch}, "scene": {0: batch}},
-                [_f32("latent_x", "batch", LATENT), _f32("latent_q", "batch", LATENT), _f32("pose", "batch", 7),
-                 TensorSpec(name="scene", dtype="int64", shape=["batch"])],
-                [_f32("refined_pose", "batch", 7), _f32("rel_pose", "batch", 7)],
-                tmp, "refine_step",
-            ),
-        }
-        rng = np.random.default_rng(7)
-        (tmp / "samples").mkdir()
-        samples = []
-        for i, scene in enumerate(SCENES):
-            file = f"samples/{scene}-000.png"
-            Image.fromarray(rng.integers(0, 256, size=(80, 96, 3), dtype=np.uint8)).save(tmp / file)
-            samples.append(Sample(file=file, scene=scene, t=(float(i), 0.5, 1.5), q=(1.0, 0.0, 0.0, 0.0)))
-        n = 40  # made-up training cameras for the scene map, facing along x with z up
-        train = LabelTable(scene=np.repeat(SCENES, n), split=np.full(n * len(SCENES), "train"),
-                           seq=np.full(n * len(SCENES), "seq-01"),
-                           img_path=np.array([f"train/{k}.png" for k in range(n * len(SCENES))]),
-                           t=rng.uniform(0, 3, (n * len(SCENES), 3)),
-                           q=np.tile([0.5, -0.5, 0.5, -0.5], (n * len(SCENES), 1)))
-        return BundleManifest(
-            bundle_id=bundle_id_for(graphs),
-            created_utc="2026-01-01T00:00:00Z",
-            scenes=SCENES,
-            visual_encoder="shared",
-            preprocess=Preprocess(resize_shorter=RESIZE_SHORTER, crop_size=CROP, mean=(0.5, 0.5, 0.5),
-                                  std=(0.5, 0.5, 0.5)),
-            graphs=graphs,
-            opset=OPSET,
-            default_iterations=2,
-            max_iterations=5,
-            pose_convention=POSE_CONVENTION,
-            training={"apr": asdict(apr_config), "pae": asdict(pae_config), "pae_rpr": asdict(rpr_config),
-                      "note": "untrained, randomly initialised test models"},
-            dataset={"name": "none", "hash": "untrained"},
-            versions={"torch": torch.__version__},
-            samples=samples,
-            scene_map=write_scene_map(tmp, build_scene_map(train, SCENES)),
-        )
-
-    return write_bundle(out_dir, build)
-
-
-def _export_paper_bundle(shared_dir: Path, out_dir: Path) -> Path:
-    """The shared bundle's apr and refine_step graphs plus an exported image_encoder: an
-    MS-Transformer initialised like the APR (as the paper's RPR encoder is), unrelated weights."""
-    torch = pytest.importorskip("torch")
-    from torch import nn
-
-    from models.ms_transformer import MSTransformer
-
-    shared = load_manifest(shared_dir)
-    torch.manual_seed(1)
-    encoder = MSTransformer(_tiny_apr_config())
-
-    class ImageEncoderGraph(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.encoder = encoder
-
-        def forward(self, image):
-            latents = self.encoder.encode(image)
-            return latents.latent_x_all, latents.latent_q_all
-
-    s = len(SCENES)
-
-    def build(tmp: Path) -> BundleManifest:
-        for file in shared.files():
-            (tmp / file).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(shared_dir / file, tmp / file)
-        graphs = dict(shared.graphs)
-        graphs["image_encoder"] = _export_graph(
-            ImageEncoderGraph(), (torch.randn(2, 3, CROP, CROP),),
-            {"image": {0: torch.export.Dim("batch", min=1, max=64)}}, [_f32("image", "batch", 3, CROP, CROP)],
-            [_f32("latent_x_all", "batch", s, LATENT), _f32("latent_q_all", "batch", s, LATENT)], tmp, "image_encoder",
-        )
-        return shared.model_copy(update={"visual_encoder": "paper", "graphs": graphs,
-                                         "bundle_id": bundle_id_for(graphs)})
-
-    return write_bundle(out_dir, build)
+    rng = np.random.default_rng(7)
+    images = out_dir.parent / f"{out_dir.name}-images"
+    images.mkdir()
+    samples = []
+    for i, scene in enumerate(SCENES):
+        path = images / f"{scene}.png"
+        Image.fromarray(rng.integers(0, 256, size=(80, 96, 3), dtype=np.uint8)).save(path)
+        samples.append(SampleImage(path, scene, (float(i), 0.5, 1.5), (1.0, 0.0, 0.0, 0.0)))
+    n = 40 * len(SCENES)  # made-up training cameras for the scene map, facing along x with z up
+    train = LabelTable(scene=np.repeat(SCENES, n // len(SCENES)), split=np.full(n, "train"),
+                       seq=np.full(n, "seq-01"), img_path=np.array([f"train/{k}.png" for k in range(n)]),
+                       t=rng.uniform(0, 3, (n, 3)), q=np.tile([0.5, -0.5, 0.5, -0.5], (n, 1)))
+    return export_models(
+        apr, rpr, out_dir, scenes=SCENES, image=ImageConfig(resize=RESIZE_SHORTER, crop=CROP, mean=(0.5,) * 3,
+                                                            std=(0.5,) * 3),
+        samples=samples, train_labels=train,
+        training={"apr": asdict(apr_config), "pae": asdict(pae_config), "pae_rpr": asdict(rpr_config),
+                  "note": "untrained, randomly initialised test models"},
+        dataset=DatasetInfo(name="none", hash="untrained"), default_iterations=2, max_iterations=5,
+    )
 
 
 @pytest.fixture(scope="session")
 def tiny_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A "shared"-mode bundle of untrained tiny models (see the module docstring)."""
-    return _export_shared_bundle(tmp_path_factory.mktemp("bundles") / "shared")
+    return _export_tiny_bundle(tmp_path_factory.mktemp("bundles") / "shared", "shared", seed=0)
 
 
 @pytest.fixture(scope="session")
-def tiny_paper_bundle(tiny_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def tiny_paper_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A "paper"-mode bundle (a separate image_encoder graph) of untrained tiny models."""
-    return _export_paper_bundle(tiny_bundle, tmp_path_factory.mktemp("bundles") / "paper")
+    return _export_tiny_bundle(tmp_path_factory.mktemp("bundles") / "paper", "paper", seed=1)
 
 
 def copy_bundle(bundle_dir: Path, out_dir: Path, *, scene_map: bool = True, **manifest_updates: Any) -> Path:

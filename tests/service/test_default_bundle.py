@@ -6,7 +6,7 @@ from PIL import Image
 from larpose.bundle import load_manifest
 from larpose.metrics import pose_errors
 from service.pipeline import Localizer
-from service.settings import DEFAULT_BUNDLE_DIR
+from service.settings import DEFAULT_BUNDLE_DIR, DEFAULT_BUNDLE_MAX_BYTES
 
 
 def _localize_samples(iterations, trace=False):
@@ -17,6 +17,11 @@ def _localize_samples(iterations, trace=False):
         rgb = np.asarray(Image.open(DEFAULT_BUNDLE_DIR / sample.file).convert("RGB"))
         results.append((sample, localizer.localize(rgb, iterations=iterations, trace=trace)))
     return manifest, results
+
+
+def test_default_bundle_keeps_to_its_size_budget():
+    size = sum(p.stat().st_size for p in DEFAULT_BUNDLE_DIR.rglob("*") if p.is_file())
+    assert 0 < size <= DEFAULT_BUNDLE_MAX_BYTES
 
 
 def test_default_bundle_has_a_sample_per_scene_and_its_figures():

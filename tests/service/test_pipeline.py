@@ -8,10 +8,11 @@ import onnxruntime as ort
 import pytest
 from PIL import Image
 
-from larpose.bundle import sha256_file
+from larpose.provenance import file_sha256
 from larpose.errors import BundleError
 from larpose.pose import orientation_error_deg, position_error_m
-from service.pipeline import ConvergenceRule, Localizer, session_options
+from larpose.sessions import session_options
+from service.pipeline import ConvergenceRule, Localizer
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +109,7 @@ def test_rejects_graph_onnxruntime_cannot_load(tiny_bundle, tmp_path):
     shutil.copytree(tiny_bundle, bundle)
     (bundle / "refine_step.onnx").write_bytes(b"not onnx")
     raw = json.loads((bundle / "manifest.json").read_text())
-    raw["graphs"]["refine_step"]["sha256"] = sha256_file(bundle / "refine_step.onnx")
+    raw["graphs"]["refine_step"]["sha256"] = file_sha256(bundle / "refine_step.onnx")
     (bundle / "manifest.json").write_text(json.dumps(raw))
     with pytest.raises(BundleError, match="onnxruntime cannot load the graph") as info:
         Localizer.from_bundle(bundle, threads=1)

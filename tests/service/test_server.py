@@ -35,8 +35,9 @@ def test_service_never_imports_torch(tiny_bundle):
             np.zeros((64, 64, 3), np.uint8), iterations=1)
         assert result.iterations == 1
         # The command modules `larpose` registers (and their packages) are torch-free by design.
-        from larpose.cli import COMMAND_MODULES
-        allowed = set(COMMAND_MODULES) | {{m.rsplit(".", 1)[0] for m in COMMAND_MODULES}}
+        from larpose.cli import command_registrars
+        modules = set(command_registrars())
+        allowed = modules | {{m.rsplit(".", 1)[0] for m in modules}}
         heavy = sorted(m for m in sys.modules if m not in allowed and m.split(".")[0] in
                        ("torch", "models", "onnx", "onnxscript", "training", "export", "bench"))
         assert not heavy, heavy

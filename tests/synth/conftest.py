@@ -4,7 +4,8 @@ from pathlib import Path
 
 import pytest
 
-from larpose.synth.render import SynthConfig, main
+from larpose.synth.plan import SynthConfig
+from larpose.synth.render import main
 
 TINY = SynthConfig(
     scenes=("stairs", "aisle"),
@@ -42,7 +43,7 @@ CLEAN = SynthConfig(
 
 
 @pytest.fixture(scope="session")
-def tiny_dataset(tmp_path_factory) -> Path:
+def tiny_render(tmp_path_factory) -> Path:
     return main(TINY, out_dir=tmp_path_factory.mktemp("synth") / "tiny")
 
 

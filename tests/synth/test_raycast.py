@@ -1,12 +1,13 @@
 import numpy as np
 import pytest
 
-from larpose.synth.raycast import PinholeCamera, SceneGeometry
+from larpose.data.intrinsics import Intrinsics
+from larpose.synth.raycast import SceneGeometry
 from larpose.synth.scenes import FACES, SCENES, Box, Scene, get_scene
 from larpose.synth.textures import Checker, Noise
 from larpose.synth.trajectories import TrajectoryConfig, look_rotation, sample_trajectory
 
-CAMERA = PinholeCamera(width=64, height=48, fx=58.5, fy=58.5, cx=32.0, cy=24.0)
+CAMERA = Intrinsics(width=64, height=48, fx=58.5, fy=58.5, cx=32.0, cy=24.0)
 
 
 def box_room() -> Scene:
@@ -56,7 +57,7 @@ def test_depth_is_the_analytic_distance_to_a_wall_and_a_box():
 
 def test_centre_pixel_depth_is_z_depth_not_range():
     geometry = geometry_of(box_room())
-    camera = PinholeCamera(width=5, height=5, fx=8.0, fy=8.0, cx=2.0, cy=2.0)
+    camera = Intrinsics(width=5, height=5, fx=8.0, fy=8.0, cx=2.0, cy=2.0)
     depth, *_ = geometry.cast_image(looking_along_x([0.5, 1.5, 1.25]), camera, camera.rays_cam())
     # Above the box, the top and the central row see the +x wall at x = 4: z-depth 3.5 for every
     # pixel, although the outer pixels' ranges along their rays are longer.

@@ -12,7 +12,9 @@ from larpose.data.scene_list import SceneList
 from larpose.data.sevenscenes import read_depth_png, read_pose_txt, read_split_file
 from larpose.errors import DatasetFormatError, LarposeError
 from larpose.pose import matrix_to_pose
-from larpose.synth.render import SynthConfig, dataset_hash, main
+from larpose.provenance import dataset_files_hash
+from larpose.synth.plan import SynthConfig
+from larpose.synth.render import HASH_EXCLUDES, main
 from larpose.synth.scenes import get_scene
 
 from .conftest import CLEAN, TINY
@@ -23,8 +25,8 @@ def frame_files(root, scene, seq, i):
     return stem.with_name(stem.name + ".color.png"), stem.with_name(stem.name + ".depth.png"), stem.with_name(stem.name + ".pose.txt")
 
 
-def test_layout_matches_the_7scenes_contract(tiny_dataset):
-    root = tiny_dataset
+def test_layout_matches_the_7scenes_contract(tiny_render):
+    root = tiny_render
     assert SceneList.for_dataset(root).names == ("stairs", "aisle")
     assert json.loads((root / "intrinsics.json").read_text()) == {
         "width": 64, "height": 48, "fx": 58.5, "fy": 58.5, "cx": 32.0, "cy": 24.0, "depth_unit_m": 0.001,
@@ -50,8 +52,8 @@ def test_layout_matches_the_7scenes_contract(tiny_dataset):
     assert (root / "contact_sheets" / "aisle.png").stat().st_size < 300_000
 
 
-def test_labels_agree_with_pose_files_and_with_data_index(tiny_dataset):
-    root = tiny_dataset
+def test_labels_agree_with_pose_files_and_with_data_index(tiny_render):
+    root = tiny_render
     train, test = index.load_split(root, "train"), index.load_split(root, "test")
     assert len(train) == len(test) == 2 * 3
     assert train.img_path[0] == "stairs/seq-01/frame-000000.color.png"
@@ -68,28 +70,28 @@ def test_labels_agree_with_pose_files_and_with_data_index(tiny_dataset):
     assert (root / "labels" / "train.csv").read_bytes() == before
 
 
-def test_synth_json_records_config_versions_and_the_dataset_hash(tiny_dataset):
-    meta = json.loads((tiny_dataset / "synth.json").read_text())
+def test_synth_json_records_config_versions_and_the_dataset_hash(tiny_render):
+    meta = json.loads((tiny_render / "synth.json").read_text())
     assert meta["config"]["scenes"] == ["stairs", "aisle"]
     assert meta["config"]["frames_per_sequence"] == 3 and meta["seed"] == 0
     assert meta["sequences"]["aisle"] == {"train": [1], "val": [], "test": [2]}
     assert meta["frames"] == 12 and set(meta["versions"]) >= {"numpy", "pillow", "scikit-image"}
-    assert meta["dataset_hash"] == dataset_hash(tiny_dataset)
+    assert meta["dataset_hash"] == dataset_files_hash(tiny_render, HASH_EXCLUDES)
     assert meta["dataset_hash_files"] == 12 * 3 + 6 + 3 + 2  # frames, split files, labels, json files
 
 
-def test_same_seed_gives_the_same_bytes_also_with_two_worker_processes(tiny_dataset, tmp_path):
+def test_same_seed_gives_the_same_bytes_also_with_two_worker_processes(tiny_render, tmp_path):
     """The CLI's defaults (2 spawned workers) render byte-identical files to TINY's in-process run."""
     out = tmp_path / "again"
     assert cli_main(["data", "synth", "--out", str(out), "--scenes", "stairs", "aisle", "--sequences", "1", "0", "1",
                      "--strides", "1", "1", "1", "--frames", "3", "--resolution", "64x48", "--seed", "0"]) == 0
     assert json.loads((out / "synth.json").read_text())["config"]["workers"] == 2
-    assert dataset_hash(out) == dataset_hash(tiny_dataset)
+    assert dataset_files_hash(out, HASH_EXCLUDES) == dataset_files_hash(tiny_render, HASH_EXCLUDES)
     color = frame_files(out, "aisle", 2, 1)[0]
-    assert color.read_bytes() == frame_files(tiny_dataset, "aisle", 2, 1)[0].read_bytes()
+    assert color.read_bytes() == frame_files(tiny_render, "aisle", 2, 1)[0].read_bytes()
 
 
-def test_held_out_test_split_with_another_seed(tiny_dataset, tmp_path):
+def test_held_out_test_split_with_another_seed(tiny_render, tmp_path):
     same = main(dataclasses.replace(TINY, splits="test", contact_sheets=False), out_dir=tmp_path / "same")
     held_out = main(dataclasses.replace(TINY, splits="test", seed=7, contact_sheets=False), out_dir=tmp_path / "seed7")
     for root in (same, held_out):
@@ -97,13 +99,13 @@ def test_held_out_test_split_with_another_seed(tiny_dataset, tmp_path):
         assert read_split_file(root / "aisle" / "TestSplit.txt") == [2]
         assert len(index.load_split(root, "train")) == 0 and len(index.load_split(root, "test")) == 6
         assert not (root / "aisle" / "seq-01").exists()
-        assert (root / "scenes.json").read_bytes() == (tiny_dataset / "scenes.json").read_bytes()
-        assert (root / "intrinsics.json").read_bytes() == (tiny_dataset / "intrinsics.json").read_bytes()
+        assert (root / "scenes.json").read_bytes() == (tiny_render / "scenes.json").read_bytes()
+        assert (root / "intrinsics.json").read_bytes() == (tiny_render / "intrinsics.json").read_bytes()
     # A sequence depends on (seed, scene, split, number) only: seed 0 renders the same test frames ...
     for i in range(3):
-        assert frame_files(same, "stairs", 2, i)[0].read_bytes() == frame_files(tiny_dataset, "stairs", 2, i)[0].read_bytes()
+        assert frame_files(same, "stairs", 2, i)[0].read_bytes() == frame_files(tiny_render, "stairs", 2, i)[0].read_bytes()
     # ... another seed another trajectory through the same scene.
-    t0 = index.load_split(tiny_dataset, "test").t
+    t0 = index.load_split(tiny_render, "test").t
     t7 = index.load_split(held_out, "test").t
     assert np.linalg.norm(t0 - t7, axis=1).min() > 0.05
 
@@ -135,11 +137,11 @@ def test_default_benchmark_covers_its_test_walks_like_7scenes():
     """The default config's trajectories (no pixels rendered): >= 85 % of test frames within 0.5 m /
     30 deg of a training frame (>= 70 % in every scene) and a nearest view <= 0.30 m (mean of medians)."""
     from larpose.data.coverage import coverage
-    from larpose.synth.render import _labels, plan_sequences
+    from larpose.synth.plan import plan_labels, plan_sequences
 
     plans = plan_sequences(SynthConfig())
-    overall = coverage(_labels(plans, "test"), _labels(plans, "train"))["overall"]
-    assert len(_labels(plans, "train")) < 7500
+    overall = coverage(plan_labels(plans, "test"), plan_labels(plans, "train"))["overall"]
+    assert len(plan_labels(plans, "train")) < 7500
     assert overall["covered_50cm_30deg"] >= 0.85 and overall["min_scene_covered_50cm_30deg"] >= 0.70
     assert overall["oracle_position_m"] <= 0.30
 
@@ -202,9 +204,9 @@ def test_back_projected_depth_lies_on_the_scene_surfaces(clean_dataset):
         assert np.minimum(to_room, to_box).max() < 0.002
 
 
-def test_rejects_an_existing_folder_and_unknown_scenes(tiny_dataset, tmp_path):
+def test_rejects_an_existing_folder_and_unknown_scenes(tiny_render, tmp_path):
     with pytest.raises(DatasetFormatError, match="already exists"):
-        main(TINY, out_dir=tiny_dataset)
+        main(TINY, out_dir=tiny_render)
     with pytest.raises(LarposeError, match="unknown scenes \\['garage'\\]"):
         main(SynthConfig(scenes=("garage",)), out_dir=tmp_path / "x")
     with pytest.raises(LarposeError, match="no sequences"):

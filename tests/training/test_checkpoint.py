@@ -6,10 +6,10 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from larpose.errors import CheckpointError  # noqa: E402
+from larpose.provenance import dataset_labels_hash  # noqa: E402
 from training.checkpoint import (  # noqa: E402
     REQUIRED_KEYS,
     check_same_dataset,
-    dataset_hash,
     load_checkpoint,
     save_checkpoint,
 )
@@ -79,14 +79,14 @@ def test_load_errors_name_the_file(tmp_path):
         load_checkpoint(foreign)
 
 
-def test_dataset_hash_follows_the_labels(tmp_path):
+def test_dataset_labels_hash_follows_the_labels(tmp_path):
     (tmp_path / "labels").mkdir()
     (tmp_path / "scenes.json").write_text('{"scenes": ["a"]}')
     (tmp_path / "labels" / "train.csv").write_text("x\n")
-    first = dataset_hash(tmp_path)
-    assert dataset_hash(tmp_path) == first and len(first) == 64
+    first = dataset_labels_hash(tmp_path)
+    assert dataset_labels_hash(tmp_path) == first and len(first) == 64
     (tmp_path / "labels" / "train.csv").write_text("y\n")
-    second = dataset_hash(tmp_path)
+    second = dataset_labels_hash(tmp_path)
     assert second != first
     ckpt = _checkpoint(dataset={"dir": str(tmp_path), "hash": second})
     check_same_dataset(ckpt, "c.pt", ["aisle", "shelf"], second)

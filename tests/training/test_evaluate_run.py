@@ -17,7 +17,7 @@ from larpose.errors import CheckpointError  # noqa: E402
 from larpose.metrics import summarize_by_scene  # noqa: E402
 from larpose.pose import orientation_error_deg, position_error_m  # noqa: E402
 from training import evaluate_run  # noqa: E402
-from training.checkpoint import load_checkpoint  # noqa: E402
+from training.checkpoint import load_checkpoint, load_model  # noqa: E402
 from training.datasets import FrameImages, Split, load_dataset  # noqa: E402
 from training.apr_cache import apr_latents, cached_apr_latents  # noqa: E402
 from training.evaluate import (  # noqa: E402
@@ -29,8 +29,6 @@ from training.evaluate import (  # noqa: E402
     uses_cached_apr,
 )
 from training.profiles import SMOKE  # noqa: E402
-from training.train_apr import load_apr  # noqa: E402
-from training.train_rpr import load_rpr  # noqa: E402
 
 SCENES = SceneList(("a", "b"))
 
@@ -63,7 +61,7 @@ def test_nearest_pose_uses_normalised_distances_within_the_estimated_scene():
 
 
 def test_nearest_variant_refines_from_the_retrieved_training_pose(smoke_run, tiny_dataset):
-    apr, rpr = load_apr(smoke_run / "apr.pt"), load_rpr(smoke_run / "rpr.pt")
+    apr, rpr = load_model(smoke_run / "apr.pt", "apr"), load_model(smoke_run / "rpr.pt", "pae_rpr")
     _, train, test = load_dataset(tiny_dataset)
     images = FrameImages(tiny_dataset, test.labels, SMOKE.image)  # smoke_run is trained with SMOKE
     rows = np.arange(len(test))
@@ -86,7 +84,7 @@ def test_nearest_variant_refines_from_the_retrieved_training_pose(smoke_run, tin
 
 
 def test_cached_apr_outputs_give_the_same_estimates_without_images(smoke_run, tiny_dataset):
-    apr, rpr = load_apr(smoke_run / "apr.pt"), load_rpr(smoke_run / "rpr.pt")
+    apr, rpr = load_model(smoke_run / "apr.pt", "apr"), load_model(smoke_run / "rpr.pt", "pae_rpr")
     assert rpr.config.visual_encoder == "shared"
     _, train, test = load_dataset(tiny_dataset)
     images = FrameImages(tiny_dataset, test.labels, SMOKE.image)

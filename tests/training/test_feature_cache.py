@@ -14,7 +14,7 @@ from training.profiles import SMOKE  # noqa: E402
 @pytest.fixture
 def apr():
     torch.manual_seed(0)
-    return MSTransformer(SMOKE.apr.model_config(2)).eval()
+    return MSTransformer.build(SMOKE.apr.model_config(2)).eval()
 
 
 def test_cached_maps_give_the_latents_of_the_augmented_images(apr, tiny_dataset, tmp_path):
@@ -61,7 +61,7 @@ def test_frozen_backbone_is_not_trained(smoke_run):
     from training.checkpoint import load_checkpoint
 
     state = load_checkpoint(smoke_run / "apr.pt")["state_dict"]
-    fresh = MSTransformer(SMOKE.apr.model_config(2)).state_dict()
+    fresh = MSTransformer.build(SMOKE.apr.model_config(2)).state_dict()
     backbone = [k for k in state if k.startswith("backbone.") and "running" not in k and "num_batches" not in k]
     assert backbone and all(torch.equal(state[k], fresh[k]) for k in backbone)
     assert not torch.equal(state["branch_t.input_proj.weight"], fresh["branch_t.input_proj.weight"])

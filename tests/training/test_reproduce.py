@@ -16,7 +16,8 @@ torch = pytest.importorskip("torch")
 
 from larpose.cli import build_parser  # noqa: E402
 from larpose.cli import main as cli_main  # noqa: E402
-from training import experiments_cli, paper_report, reproduce, runtime  # noqa: E402
+from larpose.report import figures, reproduction  # noqa: E402
+from training import experiments_cli, reproduce, runtime  # noqa: E402
 from training.checkpoint import load_checkpoint  # noqa: E402
 from training.profiles import CPU, SMOKE  # noqa: E402
 
@@ -96,7 +97,14 @@ def test_selection_pulls_in_the_runs_it_starts_from():
         reproduce.select(plan, None, ["frac30-s9"])
     assert "--run frac30-s1" in reproduce.command_line(Path("d"), Path("o"), "cpu", ["table2"], 2, 3, False, None,
                                                         ["frac30-s1"])
-    assert experiments_cli.SELECTIONS == reproduce.SELECTIONS
+
+
+def test_the_cli_offers_exactly_the_profiles():
+    from training import cli, names
+    from training.profiles import PROFILES
+
+    assert names.PROFILE_NAMES == tuple(PROFILES)
+    assert cli.PROFILE_NAMES is experiments_cli.PROFILE_NAMES is names.PROFILE_NAMES
 
 
 @pytest.fixture(scope="module")
@@ -129,7 +137,7 @@ def test_smoke_table3_writes_results_report_and_cdf(reproduced):
         with Image.open(out / "figures" / name) as png:
             assert png.format == "PNG" and png.size == (800, 440)  # 2 scenes x 2 columns, 100 dpi
     assert "![cdf at scale](figures/cdf_scale.png)" in text
-    errors = paper_report.read_frame_errors(run_dir / "eval" / "test_frames.csv", ["apr", "refined_3"])
+    errors = figures.read_frame_errors(run_dir / "eval" / "test_frames.csv", ["apr", "refined_3"])
     for scene, summary in methods["refined_3"]["scenes"].items():
         assert np.median(errors["refined_3_position_error_m"][errors["scene"] == scene]) == pytest.approx(
             summary["median_position_m"])
@@ -192,9 +200,9 @@ def test_report_only_rewrites_the_report_without_training(reproduced, tmp_path):
     source, report = reproduced
     out = tmp_path / "reports"
     shutil.copytree(source, out, ignore=shutil.ignore_patterns("*.pt", "cache", "pairs", "figures"))
-    (out / paper_report.REPORT_NAME).unlink()
+    (out / reproduction.REPORT_NAME).unlink()
     assert cli_main(["reproduce", "--data", "unused", "--out", str(out), "--report-only"]) == 0
-    assert (out / paper_report.REPORT_NAME).read_text() == report.read_text()
+    assert (out / reproduction.REPORT_NAME).read_text() == report.read_text()
     assert (out / "figures" / "cdf.png").is_file()
 
 
@@ -218,7 +226,7 @@ def test_report_computes_table2_spread_and_comparisons(tmp_path):
         (tmp_path / "runs" / name).mkdir(parents=True)
         (tmp_path / "runs" / name / "results.json").write_text(json.dumps(_hand_built_run(name, rows, apr, refined,
                                                                                            seed)))
-    text = paper_report.write_report(tmp_path).read_text()
+    text = reproduction.write_report(tmp_path).read_text()
     # 100 %: APR mean 0.22 m (sample std 0.0283), 9.0° (std 1.414); refined 0.19 m (0.0141), 7.2° (0.283)
     assert ("| 100% | 0.220 ± 0.028 m / 9.00 ± 1.41° (n=2) | 0.190 ± 0.014 m / 7.20 ± 0.28° (n=2) "
             "| -13.6 % / -20.0 % |") in text
@@ -241,7 +249,7 @@ def test_cli_registers_eval_and_reproduce_without_importing_torch():
         parser.parse_args(["reproduce", "--data", "d", "--out", "o", "--only", "table9"])
     args = parser.parse_args(["eval", "run", "--data", "d"])
     assert (args.iterations, args.split, args.out) == (3, "test", None)
-    code = ("import sys, training.experiments_cli, training.paper_report; "
+    code = ("import sys, training.experiments_cli, larpose.report.reproduction; "
             "print('torch' in sys.modules)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "False"
@@ -260,10 +268,10 @@ def test_invocations_of_concurrent_runs_all_survive(tmp_path):
 
 
 def test_cdf_scale_is_the_apr_90th_percentile_rounded_up():
-    assert [paper_report.nice_ceiling(v) for v in (0.23, 1.0, 1.7, 2.01, 38.0, 0.0004)] == pytest.approx(
+    assert [figures.nice_ceiling(v) for v in (0.23, 1.0, 1.7, 2.01, 38.0, 0.0004)] == pytest.approx(
         [0.3, 1.0, 2.0, 3.0, 40.0, 0.0004])
     pos = np.array([0.1] * 9 + [5.0, np.inf])
     errors = {"apr_position_error_m": pos, "apr_orientation_error_deg": np.array([12.0] * 11)}
-    assert paper_report.scale_limits(errors) == (0.6, 20.0)  # the 90th percentile of the finite errors: 0.59
+    assert figures.scale_limits(errors) == (0.6, 20.0)  # the 90th percentile of the finite errors: 0.59
     errors["apr_orientation_error_deg"] = np.array([150.0] * 11)
-    assert paper_report.scale_limits(errors)[1] == 180.0
+    assert figures.scale_limits(errors)[1] == 180.0

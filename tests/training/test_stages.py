@@ -17,13 +17,12 @@ from larpose.cli import main as cli_main  # noqa: E402
 from larpose.errors import CheckpointError, MissingExtraError  # noqa: E402
 from models.pose_autoencoder import PoseAutoEncoder  # noqa: E402
 from training import train_apr, train_pae  # noqa: E402
-from training.checkpoint import REQUIRED_KEYS, dataset_hash, load_checkpoint  # noqa: E402
+from larpose.provenance import dataset_labels_hash  # noqa: E402
+from training.checkpoint import REQUIRED_KEYS, load_checkpoint, load_model  # noqa: E402
 from training.datasets import load_dataset  # noqa: E402
 from training.evaluate import evaluate_pae  # noqa: E402
 from training.profiles import SMOKE  # noqa: E402
 from training.apr_cache import apr_latents  # noqa: E402
-from training.train_pae import load_pae  # noqa: E402
-from training.train_rpr import load_rpr  # noqa: E402
 
 STAGE_KINDS = {"apr": "apr", "pae": "pae", "rpr": "pae_rpr", "image_rpr": "image_rpr",
                "concat_pae_rpr": "concat_pae_rpr"}
@@ -36,7 +35,7 @@ def test_every_stage_lowers_its_loss_and_writes_a_contract_checkpoint(smoke_run,
     history = ckpt["metrics"]["train_history"]
     assert len(history) >= 2 and history[-1]["loss"] < history[0]["loss"]
     assert ckpt["scenes"] == ["aisle", "shelf"]
-    assert ckpt["dataset"]["hash"] == dataset_hash(tiny_dataset)
+    assert ckpt["dataset"]["hash"] == dataset_labels_hash(tiny_dataset)
     assert ckpt["epoch"] == len(history) and ckpt["step"] == sum(h["steps"] for h in history)
     assert ckpt["train_config"]["profile"] == "smoke" and ckpt["versions"]["torch"] == str(torch.__version__)
     assert not (smoke_run / f"{name}_last.pt").exists()
@@ -61,9 +60,9 @@ def test_pae_fit_brings_its_latents_close_to_the_aprs(smoke_run, tiny_dataset):
     history = load_checkpoint(smoke_run / "pae.pt", "pae")["metrics"]["train_history"]
     assert history[-1]["latent_mse"] < history[0]["latent_mse"] / 3
     scene_list, train, _ = load_dataset(tiny_dataset)
-    apr = train_apr.load_apr(smoke_run / "apr.pt")
+    apr = load_model(smoke_run / "apr.pt", "apr")
     latents = apr_latents(smoke_run, "train", apr, tiny_dataset, train, SMOKE)
-    trained = load_pae(smoke_run / "pae.pt")
+    trained = load_model(smoke_run / "pae.pt", "pae")
     torch.manual_seed(SMOKE.seed)
     untrained = PoseAutoEncoder(trained.config)
     mse_trained = evaluate_pae(apr, trained, latents, train, scene_list)["pae_from_ground_truth"]["latent_mse"]
@@ -75,8 +74,8 @@ def test_frozen_parts_are_cached_and_not_changed(smoke_run):
     assert (smoke_run / "cache" / "apr_latents_train.pt").is_file()
     assert (smoke_run / "cache" / "apr_latents_test.pt").is_file()
     assert len(list((smoke_run / "pairs").glob("camnet_pairs_*.csv"))) == 1
-    rpr = load_rpr(smoke_run / "rpr.pt")
-    pae = load_pae(smoke_run / "pae.pt")
+    rpr = load_model(smoke_run / "rpr.pt", "pae_rpr")
+    pae = load_model(smoke_run / "pae.pt", "pae")
     for a, b in zip(rpr.pae.state_dict().values(), pae.state_dict().values()):  # smoke: finetune_pae=False
         assert torch.equal(a, b)
 
@@ -176,13 +175,13 @@ def test_rpr_paper_mode_fine_tunes_its_own_visual_encoder_on_perturbed_pairs(smo
     ckpt = load_checkpoint(path, "pae_rpr")
     assert ckpt["components"]["visual_encoder"]["num_scenes"] == 2 and ckpt["pairs_file"] is None
     assert list(ckpt["metrics"]["test"]) == ["apr", "refined_1"] and ckpt["metrics"]["pairs"]["camnet"] == 0
-    rpr = load_rpr(path)
-    apr = train_apr.load_apr(run / "apr.pt")
+    rpr = load_model(path, "pae_rpr")
+    apr = load_model(run / "apr.pt", "apr")
     changed = [not torch.equal(a, b) for a, b in zip(rpr.visual_encoder.state_dict().values(),
                                                      apr.state_dict().values())]
     assert any(changed)  # the copy was fine-tuned; the APR itself is untouched
     assert not any(torch.equal(a, b) for a, b in zip(rpr.pae.state_dict().values(),
-                                                     load_pae(run / "pae.pt").state_dict().values()))
+                                                     load_model(run / "pae.pt", "pae").state_dict().values()))
 
 
 def test_cli_refuses_to_keep_a_stage_trained_with_other_settings(smoke_run, tiny_dataset, capsys):
@@ -221,7 +220,7 @@ def test_rpr_perturbations_fitted_to_the_validation_errors(tiny_dataset, tmp_pat
     profile = _variant(rpr={"pairs": "perturbed", "perturbation": perturbation, "eval_iterations": 1})
     ckpt = load_checkpoint(train_rpr.main(profile, data, run), "pae_rpr")
     val = load_dataset(data, with_val=True)[2]
-    apr = train_apr.load_apr(run / "apr.pt")
+    apr = load_model(run / "apr.pt", "apr")
     expected = perturbation_for(perturbation, apr_latents(run, "val", apr, data, val, SMOKE), val)
     fitted_on_train = perturbation_for(dataclasses.replace(perturbation, source="fit"),
                                        apr_latents(run, "train", apr, data, load_dataset(data)[1], SMOKE),

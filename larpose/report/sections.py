@@ -1,195 +1,42 @@
-"""The reproduction report: OUT/paper-reproduction.md and OUT/figures/*.png, from result files only.
-
-Reads what ``training.reproduce`` leaves (OUT/runs/<experiment>/results.json, the 100 % run's
-per-frame CSV, OUT/runs/invocations.json, OUT/runtime.json); imports no torch, so the report can
-be regenerated anywhere (``larpose reproduce --report-only``). Every number of ours comes from
-those files; the paper's 7Scenes numbers stand beside them (``PAPER``, with their sources), and
-each comparison sentence is computed from both (``Finding``). Sections whose runs are missing say
-which command fills them.
-"""
+"""The report's sections: each renders markdown lines (and its findings) from the results."""
 
 from __future__ import annotations
 
-import csv
-import io
-import json
-import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
 import numpy as np
-from matplotlib.figure import Figure
 
-from larpose.fsio import atomic_write_bytes, atomic_write_text
-from larpose.metrics import cdf
+from larpose.report.figures import CDF_LIMITS, cdf_figure, data_efficiency_figure, read_frame_errors, scale_limits
+from larpose.report.findings import (
+    Finding,
+    both_directions,
+    change_pair,
+    change_pct,
+    changes,
+    ours,
+    paper,
+    pct,
+    same_direction,
+)
+from larpose.report.markdown import megabytes, seconds, table
+from larpose.report.paper import PAPER, README_SOURCE
+from larpose.report.results import APR_METHOD, RUNS_DIR, Results, baseline_headline, mean_of_medians, refined_method
 
-REPORT_NAME = "paper-reproduction.md"
-FIGURES_DIR = "figures"
-RUNS_DIR = "runs"
-RESULTS_NAME = "results.json"
-INVOCATIONS_NAME = "invocations.json"
-RUNTIME_NAME = "runtime.json"
-CDF_LIMITS = (0.3, 20.0)
-"""The paper truncates its CDFs at 0.3 m and 20 degrees."""
-
-PAPER_SOURCE = "Shavit & Keller, ICCVW 2025 (shared/seed)"
-README_SOURCE = "PAE repository README (shared/research/reference-code.md §5.3)"
-PAPER = {
-    # Table 1: median position/orientation errors (m / deg), image-based vs PAE-based RPR.
-    "table1": {"ResNet34": ((0.22, 9.53), (0.24, 9.38)), "ResNet50": ((0.22, 9.75), (0.23, 9.45)),
-               "EfficientNet-B0": ((0.21, 9.36), (0.22, 8.77))},
-    # Table 2: mean of medians, (MS-Transformer, with PAE-based RPR) per training fraction.
-    "table2": {1.0: ((0.18, 7.28), (0.17, 6.69)), 0.7: ((0.18, 7.56), (0.18, 7.28)),
-               0.5: ((0.18, 7.73), (0.18, 7.32)), 0.3: ((0.20, 8.16), (0.19, 7.62))},
-    "table2_readme": {1.0: ((0.18, 7.28), (0.17, 6.69)), 0.7: ((0.19, 7.41), (0.18, 7.10)),
-                      0.5: ((0.19, 7.73), (0.18, 6.89)), 0.3: ((0.20, 8.19), (0.19, 7.12))},
-    # Table 3: iterations from the APR estimate, and the nearest training pose as the start.
-    "table3": {"nearest": (0.18, 7.03), 1: (0.17, 6.71), 2: (0.17, 6.70), 3: (0.17, 6.69)},
-    # Table 4: RPR encoder layers.
-    "table4": {2: (0.17, 6.71), 4: (0.17, 6.86), 6: (0.18, 6.75), 8: (0.18, 7.10)},
-    # Runtime section: per-iteration time and model size on a GTX 1080.
-    "runtime": {"iteration_ms": 37.0, "model_mb": 86.0},
-}
-APR_METHOD = "apr"
 ABLATIONS = {
     "encoder": ("Visual encoder of the RPR", ("shared", "paper")),
     "pairs": ("Training pairs of the RPR", ("camnet", "perturbed", "both")),
     "pae_input": ("What the PAE reads in distillation", ("ground_truth", "apr_estimate")),
 }
-
-
-def read_json(path: str | Path) -> Any:
-    return json.loads(Path(path).read_text())
-
-
-@dataclass(frozen=True)
-class Finding:
-    """One computed comparison: agrees is True/False against the paper's trend, None if informational."""
-
-    topic: str
-    text: str
-    agrees: bool | None = None
-
-
-@dataclass(frozen=True)
-class Results:
-    """Everything the report reads. runs: experiment name -> results.json, in experiment order."""
-
-    out_dir: Path
-    runs: dict[str, dict]
-    invocations: list[dict]
-    runtime: dict | None
-
-    def rows(self, section: str) -> list[tuple[str, dict]]:
-        """(row label, results) of the runs filling `section`, in run order."""
-        return [(label, r) for r in self.runs.values() for s, label in r["experiment"]["rows"] if s == section]
-
-    def row(self, section: str, label: str) -> dict | None:
-        return next((r for lab, r in self.rows(section) if lab == label), None)
-
-
-def load_results(out_dir: str | Path) -> Results:
-    out_dir = Path(out_dir)
-    runs_dir = out_dir / RUNS_DIR
-    runs = {}
-    for path in sorted(runs_dir.glob(f"*/{RESULTS_NAME}")) if runs_dir.is_dir() else []:
-        result = read_json(path)
-        runs[result["experiment"]["name"]] = result
-    order = [e for inv in (read_json(runs_dir / INVOCATIONS_NAME) if (runs_dir / INVOCATIONS_NAME).is_file() else [])
-             for e in inv["experiments"]]
-    ranked = sorted(runs, key=lambda n: (order.index(n) if n in order else len(order), n))
-    invocations = read_json(runs_dir / INVOCATIONS_NAME) if (runs_dir / INVOCATIONS_NAME).is_file() else []
-    runtime = read_json(out_dir / RUNTIME_NAME) if (out_dir / RUNTIME_NAME).is_file() else None
-    return Results(out_dir, {n: runs[n] for n in ranked}, invocations, runtime)
-
-
-# Numbers ---------------------------------------------------------------------------------------
-
 BASELINE_ROWS = (("chance", "baseline: chance (training centroid)"),
                  ("retrieval_top1", "baseline: retrieval, top-1"),
                  ("retrieval_topk", "baseline: retrieval, top-5 average"),
                  ("oracle", "baseline: oracle nearest training view"))
 """The rows of training.retrieval.BASELINES in the report."""
 
-def refined_method(result: dict) -> str:
-    return f"refined_{result['eval']['iterations']}"
-
-
-def mean_of_medians(result: dict, method: str) -> tuple[float, float]:
-    m = result["eval"]["methods"][method]["mean_of_medians"]
-    return m["position_m"], m["orientation_deg"]
-
-
-def baseline_headline(result: dict, method: str) -> tuple[float, float]:
-    m = result["baselines"][method]["mean_of_medians"]
-    return m["position_m"], m["orientation_deg"]
-
-
-def change_pct(new: float, old: float) -> float:
-    return 100.0 * (new - old) / old if old else math.inf
-
-
-def ours(pair: tuple[float, float]) -> str:
-    return f"{pair[0]:.3f} m / {pair[1]:.2f}°"
-
-
-def paper(pair: tuple[float, float]) -> str:
-    return f"{pair[0]:.2f} m / {pair[1]:.2f}°"
-
-
-def pct(value: float) -> str:
-    return f"{value:+.1f} %"
-
-
-def change_pair(new: tuple[float, float], old: tuple[float, float]) -> tuple[float, float]:
-    return change_pct(new[0], old[0]), change_pct(new[1], old[1])
-
-
-def changes(pair: tuple[float, float]) -> str:
-    return f"{pct(pair[0])} / {pct(pair[1])}"
-
-
-def _sign(value: float, tie: float = 1e-9) -> int:
-    return 0 if abs(value) <= tie else (1 if value > 0 else -1)
-
-
-def same_direction(ours_change: float, paper_change: float) -> bool:
-    """Both lower, both higher, or the paper's tie (at its 2-decimal precision) and ours within 1 %."""
-    if _sign(paper_change) == 0:
-        return abs(ours_change) <= 1.0
-    return _sign(ours_change) == _sign(paper_change)
-
-
-def _both_directions(ours_change: tuple[float, float], paper_change: tuple[float, float]) -> bool:
-    return all(same_direction(a, b) for a, b in zip(ours_change, paper_change))
-
-
-def seconds(value: float | None) -> str:
-    if value is None:
-        return "-"
-    if value >= 3600:
-        return f"{value / 3600:.1f} h"
-    if value >= 60:
-        return f"{value / 60:.1f} min"
-    return f"{value:.1f} s"
-
-
-def mebibytes(n_bytes: float) -> str:
-    return f"{n_bytes / 2**20:.1f} MiB"
-
-
-def table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    return lines + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
-
 
 def missing(section: str) -> list[str]:
     return [f"_Not run yet: `larpose reproduce --data DIR --out OUT --only {section}`._", ""]
 
-
-# Sections ----------------------------------------------------------------------------------------
 
 def setup_section(results: Results) -> list[str]:
     lines = ["## Setup", ""]
@@ -348,44 +195,6 @@ def table2_section(results: Results) -> tuple[list[str], list[Finding]]:
     return lines, findings
 
 
-def data_efficiency_figure(data: dict[float, dict[str, list]], out_dir: Path) -> str:
-    """figures/data_efficiency.png: mean of medians vs training fraction, ours and the paper's."""
-    fig = Figure(figsize=(9, 3.6))
-    fractions = sorted(data)
-    for i, (what, unit) in enumerate((("position", "m"), ("orientation", "deg"))):
-        ax = fig.add_subplot(1, 2, i + 1)
-        for key, label, style in (("apr", "APR (ours)", "o-"), ("refined", "refined (ours)", "s--")):
-            values = [[pair[i] for pair in data[f][key]] for f in fractions]
-            means = [np.mean(v) for v in values]
-            stds = [np.std(v, ddof=1) if len(v) > 1 else 0.0 for v in values]
-            ax.errorbar([100 * f for f in fractions], means, yerr=stds, fmt=style, capsize=3, label=label)
-        ax.set_xlabel("training frames (%)")
-        ax.set_ylabel(f"mean of median {what} error ({unit})")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle("Data efficiency (ours, rendered benchmark)")
-    fig.tight_layout()
-    return _save(fig, out_dir, "data_efficiency.png")
-
-
-def _save(fig: Figure, out_dir: Path, name: str) -> str:
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=100)
-    atomic_write_bytes(out_dir / FIGURES_DIR / name, buffer.getvalue())
-    return f"{FIGURES_DIR}/{name}"
-
-
-def read_frame_errors(path: Path, methods: Sequence[str]) -> dict[str, np.ndarray]:
-    """{"scene": (N,) str, "<method>_position_error_m": (N,), ...} from an eval frames CSV."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    out: dict[str, np.ndarray] = {"scene": np.array([r["scene"] for r in rows])}
-    for m in methods:
-        for suffix in ("position_error_m", "orientation_error_deg"):
-            out[f"{m}_{suffix}"] = np.array([float(r[f"{m}_{suffix}"]) for r in rows])
-    return out
-
-
 def figure_section(results: Results) -> tuple[list[str], list[Finding]]:
     lines = ["## Figure: per-scene cumulative error distributions", ""]
     result = results.row("figure", "main")
@@ -419,47 +228,6 @@ def figure_section(results: Results) -> tuple[list[str], list[Finding]]:
                         f"scenes and the median orientation error in {wins[1]} of {len(scenes)} (paper: "
                         "\"consistently improves\" in all 7 scenes)", wins[0] == wins[1] == len(scenes))]
     return lines, findings
-
-
-def nice_ceiling(value: float) -> float:
-    """The smallest 1, 2, ..., 9 times a power of ten that is >= value (> 0)."""
-    exponent = math.floor(math.log10(value))
-    return float(f"{math.ceil(round(value / 10.0 ** exponent, 9))}e{exponent}")
-
-
-def scale_limits(errors: dict[str, np.ndarray]) -> tuple[float, float]:
-    """CDF limits (m, deg) at the APR's 90th-percentile errors over all frames, rounded up (an
-    orientation error is at most 180 degrees)."""
-    limits = []
-    for suffix, fallback, cap in (("position_error_m", CDF_LIMITS[0], math.inf),
-                                  ("orientation_error_deg", CDF_LIMITS[1], 180.0)):
-        finite = errors[f"{APR_METHOD}_{suffix}"][np.isfinite(errors[f"{APR_METHOD}_{suffix}"])]
-        p90 = float(np.percentile(finite, 90)) if finite.size else 0.0
-        limits.append(min(nice_ceiling(p90), cap) if p90 > 0 else fallback)
-    return limits[0], limits[1]
-
-
-def cdf_figure(errors: dict[str, np.ndarray], scenes: Sequence[str], method: str, out_dir: Path,
-               limits: tuple[float, float], name: str) -> str:
-    """figures/<name>: one row per scene, position (left) and orientation (right) CDFs up to
-    `limits` (m, deg)."""
-    fig = Figure(figsize=(8, 2.2 * len(scenes)))
-    for row, scene in enumerate(scenes):
-        mask = errors["scene"] == scene
-        for col, (suffix, upper, unit) in enumerate((("position_error_m", limits[0], "m"),
-                                                     ("orientation_error_deg", limits[1], "deg"))):
-            ax = fig.add_subplot(len(scenes), 2, 2 * row + col + 1)
-            for shown, label, style in ((APR_METHOD, "APR", "r-"), (method, "refined", "k--")):
-                x, y = cdf(errors[f"{shown}_{suffix}"][mask], upper)
-                ax.plot(x, y, style, label=label)
-            ax.set_xlim(0, upper)
-            ax.set_ylim(0, 1)
-            ax.set_title(f"{scene}: {suffix.split('_')[0]} ({unit})", fontsize=9)
-            ax.grid(alpha=0.3)
-            if row == 0 and col == 0:
-                ax.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
-    return _save(fig, out_dir, name)
 
 
 def table3_section(results: Results) -> tuple[list[str], list[Finding]]:
@@ -496,18 +264,18 @@ def table3_section(results: Results) -> tuple[list[str], list[Finding]]:
     step = change_pair(one, apr)
     paper_step = change_pair(p[1], paper_apr)
     findings.append(Finding("Table 3", f"one iteration changes the APR's errors by {changes(step)} "
-                            f"(paper: {changes(paper_step)})", _both_directions(step, paper_step)))
+                            f"(paper: {changes(paper_step)})", both_directions(step, paper_step)))
     if n > 1:
         more = change_pair(last, one)
         paper_n = min(n, 3)
         paper_more = change_pair(p[paper_n], p[1])
         findings.append(Finding("Table 3", f"{n} iterations vs 1: {changes(more)} (paper, {paper_n} vs 1: "
-                                f"{changes(paper_more)}, \"minor\" further gains)", _both_directions(more, paper_more)))
+                                f"{changes(paper_more)}, \"minor\" further gains)", both_directions(more, paper_more)))
     start = change_pair(near, one)
     paper_start = change_pair(p["nearest"], p[1])
     findings.append(Finding("Table 3", f"starting from the nearest training pose instead of the APR estimate "
                             f"(1 iteration): {changes(start)} (paper: {changes(paper_start)}, worse)",
-                            _both_directions(start, paper_start)))
+                            both_directions(start, paper_start)))
     vs_apr = change_pair(near, apr)
     paper_vs_apr = change_pair(p["nearest"], paper_apr)
     findings.append(Finding("Table 3", f"the nearest-pose start vs the APR alone: {changes(vs_apr)} (paper: "
@@ -574,6 +342,10 @@ def ablations_section(results: Results) -> list[str]:
     return lines
 
 
+def _mb(n_bytes: float) -> str:
+    return f"{megabytes(n_bytes):.1f} MB"
+
+
 def runtime_section(results: Results) -> tuple[list[str], list[Finding]]:
     lines = ["## Runtime and model size", ""]
     rt = results.runtime
@@ -583,12 +355,12 @@ def runtime_section(results: Results) -> tuple[list[str], list[Finding]]:
     parts = sizes["rpr.pt"]["parts"]
     refine_params = parts["pae"] + parts["refiner"] + parts["visual_encoder"]
     rows = [["APR (MS-Transformer, Lite0)", f"{sizes['apr.pt']['parameters']:,}",
-             mebibytes(sizes["apr.pt"]["weights_bytes"]), mebibytes(sizes["apr.pt"]["file_bytes"])],
-            ["PAE", f"{sizes['pae.pt']['parameters']:,}", mebibytes(sizes["pae.pt"]["weights_bytes"]),
-             mebibytes(sizes["pae.pt"]["file_bytes"])],
+             _mb(sizes["apr.pt"]["weights_bytes"]), _mb(sizes["apr.pt"]["file_bytes"])],
+            ["PAE", f"{sizes['pae.pt']['parameters']:,}", _mb(sizes["pae.pt"]["weights_bytes"]),
+             _mb(sizes["pae.pt"]["file_bytes"])],
             ["PAE-based RPR (PAE + refiner" + (" + visual encoder" if parts["visual_encoder"] else "") + ")",
-             f"{refine_params:,} (refiner {parts['refiner']:,})", mebibytes(4 * refine_params),
-             mebibytes(sizes["rpr.pt"]["file_bytes"])]]
+             f"{refine_params:,} (refiner {parts['refiner']:,})", _mb(4 * refine_params),
+             _mb(sizes["rpr.pt"]["file_bytes"])]]
     lines += table(["model", "parameters", "float32 weights", "checkpoint file (with optimizer state)"], rows) + [""]
     t = rt["torch"]
     timing_rows = [[f"torch, {t['threads']} thread(s)", stage, f"{v['median_ms']:.2f}", f"{v['p90_ms']:.2f}"]
@@ -601,14 +373,14 @@ def runtime_section(results: Results) -> tuple[list[str], list[Finding]]:
     lines += table(["runtime", "stage", "median ms", "p90 ms"], timing_rows) + [""]
     if "onnx" in rt:
         lines += ["ONNX graphs (bundle `" + rt["onnx"]["bundle_id"] + "`): "
-                  + ", ".join(f"{k}.onnx {mebibytes(v)}" for k, v in rt["onnx"]["graph_bytes"].items()) + ".", ""]
+                  + ", ".join(f"{k}.onnx {_mb(v)}" for k, v in rt["onnx"]["graph_bytes"].items()) + ".", ""]
     else:
         lines += [f"No ONNX figures: {rt['onnx_unavailable']}.", ""]
     ratio = t["stages"]["refine_step"]["median_ms"] / t["stages"]["apr"]["median_ms"]
     findings = [Finding("Runtime", f"one refinement iteration takes {ratio:.2f}x the APR's time in torch on this "
                         f"CPU (paper: about {PAPER['runtime']['iteration_ms']:g} ms per iteration on a GTX 1080, "
                         "\"comparable to the runtime of an APR\")"),
-                Finding("Runtime", f"the refinement model holds {mebibytes(4 * refine_params)} of float32 weights "
+                Finding("Runtime", f"the refinement model holds {_mb(4 * refine_params)} of float32 weights "
                         f"(paper: {PAPER['runtime']['model_mb']:g} MB with EfficientNet-B0 and its own "
                         "fine-tuned MS-Transformer)")]
     return lines, findings
@@ -625,41 +397,3 @@ def findings_section(findings: Sequence[Finding]) -> list[str]:
     if counted:
         lines += ["", f"{sum(f.agrees for f in counted)} of {len(counted)} checked trends agree with the paper."]
     return lines + [""]
-
-
-CAVEATS = [
-    "## Caveats",
-    "",
-    "- The data are the project's rendered benchmark (synthetic indoor scenes, 7Scenes layout), not 7Scenes: "
-    "absolute errors are not comparable with the paper's, only the trends are.",
-    "- The runs use a CPU-sized recipe (smaller input, fewer layers and epochs, capped RPR steps) and an "
-    "EfficientNet-Lite0 backbone where the paper trains EfficientNet-B0 models for 30 epochs on a GPU.",
-    "- The reference's subsets are drawn with replacement; ours without (exactly k % distinct frames per scene).",
-    "- Localization failures count as infinite errors (none are dropped); medians are per scene, then averaged.",
-    "- The benchmark has no validation split: the `cpu` recipe's RPR choices (perturbed pairs, their noise scale) "
-    "were compared on the test split, so the base run's refinement figures are slightly optimistic.",
-    "- One seed per run unless a row says n > 1; where Table 2 has several, their spread (± sample std) shows how "
-    "far one recipe moves between seeds: compare it with a difference before reading one into it.",
-    "",
-]
-
-
-def write_report(out_dir: str | Path) -> Path:
-    """Write OUT/paper-reproduction.md and its figures from OUT's result files; returns the report."""
-    results = load_results(out_dir)
-    lines = ["# Reproducing \"Relative Pose Regression with Pose Auto-Encoders\"", "",
-             f"Generated by `larpose reproduce` from this project's own training runs in `{RUNS_DIR}/`; paper "
-             f"numbers are 7Scenes figures from {PAPER_SOURCE} unless marked. Regenerate with "
-             "`larpose reproduce --data DIR --out OUT --report-only`.", ""]
-    lines += setup_section(results)
-    findings: list[Finding] = []
-    for section in (table1_section, table2_section, figure_section, table3_section, table4_section):
-        body, found = section(results)
-        lines += body
-        findings += found
-    lines += ablations_section(results)
-    body, found = runtime_section(results)
-    lines += body
-    findings += found
-    lines += findings_section(findings) + CAVEATS
-    return atomic_write_text(Path(out_dir) / REPORT_NAME, "\n".join(lines))
