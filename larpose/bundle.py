@@ -115,6 +115,8 @@ def _check_sha256(value: str) -> str:
 
 def _check_tensor(graph: str, tensor: TensorSpec, sizes: dict[str, int | str]) -> None:
     """ValueError unless `tensor` has its TENSORS dtype and shape; binds D and M in `sizes` on first sight."""
+    if tensor.name not in TENSORS:
+        raise ValueError(f"graph {graph!r} tensor {tensor.name!r} has no dtype and shape in the contract (TENSORS)")
     dtype, shape = TENSORS[tensor.name]
     bound = [sizes.setdefault(d, got) if isinstance(d, str) and d != BATCH_DIM else d
              for d, got in zip(shape, tensor.shape)]

@@ -159,11 +159,6 @@ class Localizer:
                 raise BundleError(path, f"onnxruntime cannot load the graph: {exc}") from None
             _check_signature(path, name, spec, session, self._io)
             self._sessions[name] = session
-        crop = manifest.preprocess.crop_size
-        image_shape = [d.shape for d in manifest.graphs["apr"].inputs if d.name == "image"][0]
-        if image_shape[1:] != [3, crop, crop]:
-            raise BundleError(self.bundle_dir / manifest.graphs["apr"].file,
-                              f"image input {image_shape} does not match crop_size {crop}")
 
     @classmethod
     def from_bundle(cls, bundle_dir: str | Path, threads: int, verify: bool = True,

@@ -97,7 +97,8 @@ def test_rejects_manifest_that_disagrees_with_the_graph(tiny_bundle, tmp_path):
     bundle = tmp_path / "bundle"
     shutil.copytree(tiny_bundle, bundle)
     raw = json.loads((bundle / "manifest.json").read_text())
-    raw["graphs"]["apr"]["inputs"][0]["shape"] = ["batch", 3, 32, 32]
+    raw["graphs"]["apr"]["inputs"][0]["shape"] = ["batch", 3, 32, 32]  # as the contract says for a 32 px crop
+    raw["preprocess"]["crop_size"] = 32
     (bundle / "manifest.json").write_text(json.dumps(raw))
     with pytest.raises(BundleError, match=r"tensor 'image' is tensor\(float\)") as info:
         Localizer.from_bundle(bundle, threads=1)

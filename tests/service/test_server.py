@@ -34,10 +34,11 @@ def test_service_never_imports_torch(tiny_bundle):
         result = Localizer.from_bundle({str(tiny_bundle)!r}, threads=1).localize(
             np.zeros((64, 64, 3), np.uint8), iterations=1)
         assert result.iterations == 1
-        # The command modules `larpose` registers (and their packages) are torch-free by design.
+        # The command modules `larpose` registers (their packages, and the names they offer) are
+        # torch-free by design.
         from larpose.cli import command_registrars
         modules = set(command_registrars())
-        allowed = modules | {{m.rsplit(".", 1)[0] for m in modules}}
+        allowed = modules | {{m.rsplit(".", 1)[0] for m in modules}} | {{"training.names"}}
         heavy = sorted(m for m in sys.modules if m not in allowed and m.split(".")[0] in
                        ("torch", "models", "onnx", "onnxscript", "training", "export", "bench"))
         assert not heavy, heavy
