@@ -7,6 +7,8 @@
    weights inside each .onnx file (one file per graph, no external data).
 3. Check every graph under onnxruntime against torch on the sample images (``CHECK_RTOL``,
    ``CHECK_ATOL``, the parity test's per-graph tolerance); a mismatch fails the export.
+   refine_unrolled.onnx chains `unroll` copies of refine_step.onnx (export.unroll) and is checked
+   against refine_step run `unroll` times under onnxruntime, same tolerances.
 4. Copy a few test-split images per scene into samples/ with their ground truth, write the scenes'
    top-down map from the training split (larpose.scene_map), and write the manifest
    (larpose.bundle.BundleManifest) with the run's measured test-split figures.
@@ -40,6 +42,7 @@ from tqdm import tqdm
 from larpose.bundle import (
     BATCH_DIM,
     POSE_CONVENTION,
+    REFINE_UNROLLED,
     BundleManifest,
     DatasetInfo,
     Preprocess,
@@ -56,7 +59,8 @@ from larpose.provenance import dataset_labels_hash, package_versions, utc_now
 from larpose.scene_map import build_scene_map, write_scene_map
 from export.graphs import build_graphs
 from export.quantize import QUANTIZE_MODES, quantize_bundle
-from export.signature import graph_signature, opset_of
+from export.signature import CHECK_ATOL, CHECK_RTOL, graph_signature, opset_of
+from export.unroll import write_unrolled
 import models
 from models import pose_torch
 from models.ms_transformer import MSTransformer
@@ -69,7 +73,6 @@ log = logging.getLogger(__name__)
 
 OPSET = 18
 """The exporter's native opset (torchlib is written at 18): no version conversion step."""
-CHECK_RTOL, CHECK_ATOL = 1e-3, 1e-5
 EXPORT_PACKAGES = ("larpose", "python", "torch", "onnx", "onnxscript", "onnxruntime", "numpy")
 """The versions a manifest records."""
 STAGE_FILES = {"apr": "apr.pt", "pae": "pae.pt", "rpr": "rpr.pt"}
@@ -244,17 +247,21 @@ def export_models(
     quantize: str | None = None,
     default_iterations: int = 3,
     max_iterations: int = 10,
+    unroll: int = 3,
     overwrite: bool = False,
 ) -> Path:
-    """Write the bundle of `apr` and `rpr` (steps 2-5 of the module docstring) to `out_dir`.
+    """Write the bundle of `apr` and `rpr` (the steps of the module docstring) to `out_dir`.
 
     `samples` go to samples/ and trace the graphs; `train_labels` give the scene map; `training`,
-    `dataset` and `metrics` go into the manifest as they are.
+    `dataset` and `metrics` go into the manifest as they are. `unroll`: N of the refine_unrolled
+    graph (N refine steps in one call; 2 <= N <= max_iterations).
     """
     if quantize is not None and quantize not in QUANTIZE_MODES:
         raise ValueError(f"unknown quantization {quantize!r}; choose one of {QUANTIZE_MODES}")
     if not 0 < default_iterations <= max_iterations:
         raise ValueError(f"need 0 < default_iterations ({default_iterations}) <= max_iterations ({max_iterations})")
+    if not 2 <= unroll <= max_iterations:
+        raise ValueError(f"need 2 <= unroll ({unroll}) <= max_iterations ({max_iterations})")
     out_dir = Path(out_dir)
     scenes = list(scenes)
     mode = rpr.config.visual_encoder
@@ -289,6 +296,9 @@ def export_models(
             log.info("%s: exported in %.1f s, %.1f MB, max |onnxruntime - torch| %.2g",
                      name, time.perf_counter() - t0, path.stat().st_size / 1e6, diff)
             specs[name] = graph_spec(tmp, path.name, *graph_signature(path))
+        names = graph_io(mode)["refine_step"][0]
+        specs[REFINE_UNROLLED] = write_unrolled(tmp, specs["refine_step"], unroll,
+                                                {k: v.numpy() for k, v in zip(names, examples["refine_step"])})
 
         return BundleManifest(
             bundle_id=bundle_id_for(specs),
@@ -323,6 +333,7 @@ def main(
     *,
     default_iterations: int = 3,
     max_iterations: int = 10,
+    unroll: int = 3,
     samples_per_scene: int = 1,
     data_dir: str | Path | None = None,
     overwrite: bool = False,
@@ -331,6 +342,7 @@ def main(
 
     `data_dir`: the dataset the run was trained on (default: the folder recorded in the
     checkpoints); its labels must hash as recorded. Samples come from its test split.
+    `unroll`: N of the refine_unrolled graph (N refine steps in one call; 2 <= N <= max_iterations).
     """
     if samples_per_scene < 1:
         raise ValueError(f"samples_per_scene must be >= 1, got {samples_per_scene}")
@@ -364,7 +376,8 @@ def main(
         run.apr, run.rpr, out_dir, scenes=run.scenes, image=run.image, samples=samples,
         train_labels=load_split(data_dir, "train"), training=training,
         dataset=DatasetInfo(name=data_dir.resolve().name, hash=recorded["hash"]), metrics=run_metrics(run),
-        quantize=quantize, default_iterations=default_iterations, max_iterations=max_iterations, overwrite=overwrite,
+        quantize=quantize, default_iterations=default_iterations, max_iterations=max_iterations, unroll=unroll,
+        overwrite=overwrite,
     )
     log.info("bundle %s written in %.1f s", out_dir, time.perf_counter() - started)
     return out_dir

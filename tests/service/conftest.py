@@ -3,9 +3,9 @@
 ``tiny_bundle`` / ``tiny_paper_bundle`` are ``export.export_bundle.export_models`` of UNTRAINED,
 randomly initialised (seeded) models: an MS-Transformer APR with one layer per branch and no
 ImageNet weights, a PAE and a one-layer PAE-RPR ("shared", or "paper" with its own MS-Transformer),
-64x64 crop, two scenes. Their poses mean nothing; the tests check schemas, consistency and errors,
-never accuracy. The sample images are seeded noise with made-up ground truth; the scene map is of
-made-up training cameras.
+64x64 crop, two scenes; their refine_unrolled graph chains ``UNROLLED`` = 2 refine steps. Their
+poses mean nothing; the tests check schemas, consistency and errors, never accuracy. The sample
+images are seeded noise with made-up ground truth; the scene map is of made-up training cameras.
 """
 
 from __future__ import annotations
@@ -34,6 +34,8 @@ from larpose.data.labels_csv import LabelTable
 SCENES = ["aisle", "checkout"]
 CROP = 64
 RESIZE_SHORTER = 72
+UNROLLED = 2
+"""Steps of the tiny bundles' refine_unrolled graph."""
 
 
 def _export_tiny_bundle(out_dir: Path, visual_encoder: str, seed: int) -> Path:
@@ -76,6 +78,7 @@ def _export_tiny_bundle(out_dir: Path, visual_encoder: str, seed: int) -> Path:
         training={"apr": asdict(apr_config), "pae": asdict(pae_config), "pae_rpr": asdict(rpr_config),
                   "note": "untrained, randomly initialised test models"},
         dataset=DatasetInfo(name="none", hash="untrained"), default_iterations=2, max_iterations=5,
+        unroll=UNROLLED,
     )
 
 
