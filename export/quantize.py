@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import logging
 import shutil
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Literal
 
@@ -36,16 +35,13 @@ from larpose.bundle import (
     write_bundle,
 )
 from larpose.errors import BundleError
+from larpose.provenance import utc_now
 
 log = logging.getLogger(__name__)
 
 QuantizeMode = Literal["int8"]
 QUANTIZE_MODES: tuple[str, ...] = ("int8",)
 
-
-def utc_now() -> str:
-    """The manifest's ``created_utc``: ISO 8601, seconds, UTC."""
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
 def quantize_graph(src: str | Path, dst: str | Path, mode: QuantizeMode = "int8") -> Path:

@@ -11,12 +11,8 @@ fixed per-call cost of onnxruntime is paid once per K steps. Every step's pose i
 the steps of one call share its time evenly in ``StageTimings.refine_ms``. The size of the last step (how far it moved the
 pose) is reported with a ``converged`` flag by a ``ConvergenceRule``.
 
-Session options (one session per graph, created once, after any worker fork):
-``intra_op_num_threads`` = the caller's count (Settings: physical cores // workers), because the
-default pins one thread per physical core of the host and several workers would oversubscribe;
-``inter_op_num_threads`` = 1 and ``ORT_SEQUENTIAL`` (the graphs are chains, parallel mode only
-adds threads); ``ORT_ENABLE_ALL`` graph optimisations; thread spinning off, so idle pools do not
-burn the cores other workers and requests need; ``CPUExecutionProvider`` named explicitly.
+One session per graph, created once, after any worker fork, with ``larpose.sessions``' options
+(intra-op threads = the caller's count; Settings: physical cores // workers).
 The batch dimension is dynamic (a batch of B images runs each graph once with B rows); the
 image size is static (crop_size square).
 
@@ -40,6 +36,7 @@ from larpose.bundle import MEMORY, REFINE_UNROLLED, BundleManifest, GraphSpec, g
 from larpose.errors import BundleError
 from larpose.pose import normalize_pose, orientation_error_deg, position_error_m
 from larpose.preprocess import preprocess_image
+from larpose.sessions import cpu_session
 
 _ORT_DTYPES = {"float32": "tensor(float)", "int64": "tensor(int64)"}
 
@@ -116,18 +113,6 @@ class LocalizationResult:
     """Of the whole pass; a batch's results share it."""
 
 
-def session_options(threads: int) -> ort.SessionOptions:
-    """The documented CPU session options (see the module docstring)."""
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    options.add_session_config_entry("session.inter_op.allow_spinning", "0")
-    return options
-
-
 def _check_signature(path: Path, name: str, spec: GraphSpec, session: ort.InferenceSession,
                      io: dict[str, tuple[tuple[str, ...], tuple[str, ...]]]) -> None:
     """The session's inputs and outputs must be the contract's and match the manifest's specs."""
@@ -171,24 +156,17 @@ class Localizer:
         self.threads = threads
         self.convergence = convergence
         self.bundle_bytes = sum((self.bundle_dir / f).stat().st_size for f in manifest.files())
-        options = session_options(threads)
         self._sessions: dict[str, ort.InferenceSession] = {}
         for name, spec in manifest.graphs.items():
             if name == REFINE_UNROLLED and not use_unrolled:
                 continue
             path = self.bundle_dir / spec.file
             try:
-                session = ort.InferenceSession(str(path), sess_options=options,
-                                               providers=["CPUExecutionProvider"])
+                session = cpu_session(path, threads)
             except Exception as exc:  # onnxruntime raises several private exception types
                 raise BundleError(path, f"onnxruntime cannot load the graph: {exc}") from None
             _check_signature(path, name, spec, session, self._io)
             self._sessions[name] = session
-        crop = manifest.preprocess.crop_size
-        image_shape = [d.shape for d in manifest.graphs["apr"].inputs if d.name == "image"][0]
-        if image_shape[1:] != [3, crop, crop]:
-            raise BundleError(self.bundle_dir / manifest.graphs["apr"].file,
-                              f"image input {image_shape} does not match crop_size {crop}")
 
     @classmethod
     def from_bundle(cls, bundle_dir: str | Path, threads: int, verify: bool = True,

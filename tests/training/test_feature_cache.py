@@ -14,7 +14,7 @@ from training.profiles import SMOKE  # noqa: E402
 @pytest.fixture
 def apr():
     torch.manual_seed(0)
-    return MSTransformer(SMOKE.apr.model_config(2)).eval()
+    return MSTransformer.build(SMOKE.apr.model_config(2)).eval()
 
 
 def test_cached_maps_give_the_latents_of_the_augmented_images(apr, tiny_dataset, tmp_path):
@@ -61,7 +61,7 @@ def test_frozen_backbone_is_not_trained(smoke_run):
     from training.checkpoint import load_checkpoint
 
     state = load_checkpoint(smoke_run / "apr.pt")["state_dict"]
-    fresh = MSTransformer(SMOKE.apr.model_config(2)).state_dict()
+    fresh = MSTransformer.build(SMOKE.apr.model_config(2)).state_dict()
     backbone = [k for k in state if k.startswith("backbone.")]
     assert backbone and all(torch.equal(state[k], fresh[k]) for k in backbone)  # batch-norm statistics too
     assert not torch.equal(state["branch_t.input_proj.weight"], fresh["branch_t.input_proj.weight"])
@@ -75,7 +75,7 @@ def test_tune_last_trains_only_the_stages_past_the_orientation_map(tiny_dataset,
 
     profile = dataclasses.replace(SMOKE, apr=dataclasses.replace(SMOKE.apr, backbone="tune_last"))
     state = load_checkpoint(train_apr.main(profile, tiny_dataset, tmp_path / "run"))["state_dict"]
-    fresh = MSTransformer(SMOKE.apr.model_config(2)).state_dict()
+    fresh = MSTransformer.build(SMOKE.apr.model_config(2)).state_dict()
     tuned = ("backbone.stages.3.", "backbone.stages.4.")  # reduction_3 is the output of stages.2
     changed = {k for k in state if k.startswith("backbone.") and not torch.equal(state[k], fresh[k])}
     assert changed and all(k.startswith(tuned) for k in changed)
