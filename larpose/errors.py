@@ -5,7 +5,8 @@
     ├── BundleError           a model bundle is missing, invalid or corrupt (path)
     │   └── ChecksumMismatch  a bundle file's sha256 differs from its manifest
     ├── CheckpointError       a training checkpoint cannot be read or does not match (path)
-    └── MissingExtraError     an optional dependency group is not installed
+    ├── MissingExtraError     an optional dependency group is not installed
+    └── UsageError            command-line flags that cannot go together (the flags)
 """
 
 from __future__ import annotations
@@ -48,3 +49,7 @@ class MissingExtraError(LarposeError):
             f"this command needs the '{extra}' extra ({module} is not installed): "
             f"pip install 'larpose[{extra}]'"
         )
+
+
+class UsageError(LarposeError):
+    """Flags that parse one by one but not together, e.g. ``--workers`` with ``--engine ray``."""

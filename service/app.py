@@ -9,7 +9,7 @@ calls the factory after its fork, so sessions are never shared across processes.
 from __future__ import annotations
 
 import logging
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from typing import Any
 
@@ -32,7 +32,7 @@ from service.telemetry import ServiceMetrics
 log = logging.getLogger(__name__)
 
 
-def _lifespan(settings: Settings):
+def _lifespan(settings: Settings, fleet_readiness: Callable[[], Awaitable[str | None]] | None):
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[dict[str, Any]]:
         threads = settings.intra_op_threads()
@@ -51,6 +51,7 @@ def _lifespan(settings: Settings):
             gate=InferenceGate(settings.inference_concurrency + settings.max_queued),
             limiter=anyio.CapacityLimiter(settings.inference_concurrency),
             scene_map=load_scene_map(settings.bundle_dir, localizer.manifest.scene_map),
+            fleet_readiness=fleet_readiness,
         )
         manifest = localizer.manifest
         service.metrics.bundle.labels(manifest.bundle_id, manifest.visual_encoder, str(len(manifest.scenes))).set(1)
@@ -70,8 +71,12 @@ def _lifespan(settings: Settings):
     return lifespan
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None,
+               fleet_readiness: Callable[[], Awaitable[str | None]] | None = None) -> FastAPI:
     """The service app for `settings` (default: ``Settings()`` from the environment).
+
+    `fleet_readiness` (the Ray engine's): an extra readiness condition beyond this process, called
+    by the readiness routes; it returns why the fleet is not ready, or None.
 
     ``/`` is the page (service/web), ``/docs`` and ``/redoc`` load Swagger UI and ReDoc from the
     fastapi-offline package: nothing is fetched from outside, the service may run air-gapped.
@@ -86,7 +91,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             "`quaternion_wxyz` the camera-to-world rotation (w first, w >= 0). Errors are RFC 9457 "
             "`application/problem+json` documents with a stable `code`."
         ),
-        lifespan=_lifespan(settings),
+        lifespan=_lifespan(settings, fleet_readiness),
     )
     install_problem_handlers(app)
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes,

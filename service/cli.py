@@ -1,10 +1,13 @@
-"""`larpose serve`: run the HTTP service under uvicorn (torch-free).
+"""`larpose serve`: run the HTTP service under uvicorn, or as Ray Serve replicas (torch-free).
 
 Flags override the ``LARPOSE_*`` environment, which overrides the defaults of
 ``service.settings.Settings``. The flags are handed to the workers as ``LARPOSE_*`` variables:
 uvicorn runs in factory mode (``service.app:create_app_from_env``), so each worker process builds
 its own app, and its own onnxruntime sessions, after it starts. The benchmark token is read from
 ``LARPOSE_BENCHMARK_TOKEN`` only (a flag would show in the process list).
+
+``--engine ray`` (the ``ray`` extra) deploys the same app as Ray Serve replicas instead
+(service.ray_engine); the flags of uvicorn's own connection handling have no Ray counterpart there.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import argparse
 import copy
 import functools
 import importlib.util
+import logging
 import os
 import shutil
 import signal
@@ -20,7 +24,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from larpose.errors import MissingExtraError
+from larpose.errors import MissingExtraError, UsageError
 
 _FLAGS = (
     # (flag, Settings field, type, help)
@@ -49,6 +53,19 @@ _FLAGS = (
      "... and turned it by at most this many degrees (default 1.0)"),
 )
 
+_UVICORN_ONLY = ("workers", "header_timeout_s", "max_connections")
+"""Settings fields only the uvicorn engine applies (Ray's proxy has no per-replica counterpart)."""
+_RAY_FLAGS = (
+    # (flag, dest, type, default, help)
+    ("--replicas", "replicas", int, 1, "replicas started, each loading the bundle once"),
+    ("--min-replicas", "min_replicas", int, None, "autoscaling lower bound (default: --replicas)"),
+    ("--max-replicas", "max_replicas", int, None, "autoscaling upper bound (default: --replicas, no autoscaling)"),
+    ("--target-ongoing-requests", "target_ongoing_requests", float, 2.0,
+     "autoscaling target: requests in flight per replica (default 2, Ray's)"),
+    ("--address", "address", str, None, "existing Ray cluster to deploy on, e.g. auto or ray://head:10001 "
+                                        "(default: start a local Ray instance)"),
+)
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     serve = subparsers.add_parser(
@@ -59,12 +76,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     for flag, field, kind, text in _FLAGS:
         serve.add_argument(flag, dest=field, type=kind, default=None, help=f"{text}; env LARPOSE_{field.upper()}")
+    serve.add_argument("--engine", choices=("uvicorn", "ray"), default="uvicorn",
+                       help="uvicorn processes on this machine (default), or Ray Serve replicas (the ray extra)")
+    ray_flags = serve.add_argument_group("Ray engine (--engine ray)")
+    for flag, dest, kind, default, text in _RAY_FLAGS:
+        ray_flags.add_argument(flag, dest=dest, type=kind, default=None, help=text)
     serve.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"),
                        help="uvicorn log level")
     serve.set_defaults(handler=_serve)
 
 
 def _serve(args: argparse.Namespace) -> int:
+    if args.engine == "ray":
+        return _serve_ray(args)
+    given = [flag for flag, dest, *_ in _RAY_FLAGS if getattr(args, dest) is not None]
+    if given:
+        raise UsageError(f"{', '.join(given)}: only with --engine ray")
     for module in ("fastapi", "uvicorn", "onnxruntime", "pydantic_settings", "multipart", "prometheus_client",
                    "psutil", "fastapi_offline"):
         if importlib.util.find_spec(module) is None:
@@ -77,7 +104,7 @@ def _serve(args: argparse.Namespace) -> int:
     from service.settings import Settings
     from service.telemetry import MULTIPROC_ENV
 
-    overrides = {field: getattr(args, field) for _, field, _, _ in _FLAGS if getattr(args, field) is not None}
+    overrides = _overrides(args)
     settings = Settings(**overrides)
     # Fail here with one clear line (naming the file) rather than in every worker's lifespan;
     # each worker verifies the checksums again when it loads the sessions.
@@ -112,3 +139,32 @@ def _serve(args: argparse.Namespace) -> int:
         if metrics_dir is not None:
             shutil.rmtree(metrics_dir, ignore_errors=True)
     return 0
+
+
+def _overrides(args: argparse.Namespace) -> dict:
+    """The Settings fields given as flags."""
+    return {field: getattr(args, field) for _, field, _, _ in _FLAGS if getattr(args, field) is not None}
+
+
+def _serve_ray(args: argparse.Namespace) -> int:
+    for module in ("ray", "ray.serve", "onnxruntime", "fastapi", "pydantic_settings", "multipart",
+                   "prometheus_client", "psutil", "fastapi_offline"):
+        if importlib.util.find_spec(module.split(".")[0]) is None:
+            raise MissingExtraError("ray", module)
+    from larpose.bundle import load_manifest
+    from service.ray_engine import ReplicaPlan, serve_ray
+    from service.settings import Settings
+
+    overrides = _overrides(args)
+    uvicorn_only = [flag for flag, field, _, _ in _FLAGS if field in _UVICORN_ONLY and field in overrides]
+    if uvicorn_only:
+        raise UsageError(f"{', '.join(uvicorn_only)}: only with --engine uvicorn (use --replicas with ray)")
+    settings = Settings(**overrides)
+    load_manifest(settings.bundle_dir, verify=True)  # one clear line now, not one per replica
+    plan_fields = {dest: getattr(args, dest) for _, dest, *_ in _RAY_FLAGS if getattr(args, dest) is not None}
+    try:
+        plan = ReplicaPlan(**plan_fields)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    logging.getLogger("service").setLevel(args.log_level.upper())
+    return serve_ray(settings, plan)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import TypeVar
 
@@ -62,7 +62,8 @@ class ServiceState:
 
     `limiter` bounds the worker threads running inference (``inference_concurrency``); `gate`
     bounds admitted requests (that plus ``max_queued``); `benchmark_slot` allows one benchmark;
-    `scene_map` is the bundle's top-down map, if it has one.
+    `scene_map` is the bundle's top-down map, if it has one; `fleet_readiness`, where this process
+    is one replica of several (the Ray engine), says why the others are not all ready (None: they are).
     """
 
     settings: Settings
@@ -71,8 +72,15 @@ class ServiceState:
     gate: InferenceGate
     limiter: anyio.CapacityLimiter
     scene_map: SceneMap | None = None
+    fleet_readiness: Callable[[], Awaitable[str | None]] | None = None
     benchmark_slot: anyio.Semaphore = field(default_factory=lambda: anyio.Semaphore(1))
     ready: bool = False
+
+    async def not_ready(self) -> str | None:
+        """Why this service is not ready to answer (bundle not loaded, a replica not ready), or None."""
+        if not self.ready:
+            return "the model bundle is not loaded and warmed up"
+        return None if self.fleet_readiness is None else await self.fleet_readiness()
 
     @property
     def max_iterations(self) -> int:

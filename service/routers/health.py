@@ -18,8 +18,9 @@ async def live() -> Response:
 
 @router.get("/v2/health/ready", response_class=Response, responses={503: {"description": "not ready"}})
 async def ready(service: ServiceDep) -> Response:
-    """200 (empty body) once the bundle is loaded, verified and warmed up; 503 otherwise (OIP v2)."""
-    return Response(status_code=200 if service.ready else 503)
+    """200 (empty body) once the bundle is loaded, verified and warmed up (on every replica, under
+    the Ray engine); 503 otherwise (OIP v2)."""
+    return Response(status_code=503 if await service.not_ready() else 200)
 
 
 @router.get("/healthz")
@@ -30,7 +31,9 @@ async def healthz() -> dict[str, str]:
 
 @router.get("/readyz", responses=problem_responses("not_ready"))
 async def readyz(service: ServiceDep) -> dict[str, str]:
-    """Readiness: {"status": "ready", "bundle_id": ...}, or 503 not_ready."""
-    if not service.ready:
-        raise ProblemError("not_ready", "the model bundle is not loaded and warmed up")
+    """Readiness: {"status": "ready", "bundle_id": ...}, or 503 not_ready (bundle not loaded and
+    warmed up; under the Ray engine, also while any replica is not)."""
+    reason = await service.not_ready()
+    if reason is not None:
+        raise ProblemError("not_ready", reason)
     return {"status": "ready", "bundle_id": service.localizer.manifest.bundle_id}

@@ -129,7 +129,7 @@ def _metadata(name: str, version: str | None, service: ServiceState) -> dict[str
 async def model_ready(name: str, service: ServiceDep) -> Response:
     """200 (empty body) when the model is ready, 503 otherwise; 404 for another name (OIP v2)."""
     check_model(name)
-    return Response(status_code=200 if service.ready else 503)
+    return Response(status_code=503 if await service.not_ready() else 200)
 
 
 @router.get("/v2/models/{name}/versions/{version}/ready", response_class=Response,
@@ -137,4 +137,4 @@ async def model_ready(name: str, service: ServiceDep) -> Response:
 async def model_version_ready(name: str, version: str, service: ServiceDep) -> Response:
     """The same as ``/v2/models/{name}/ready`` for the one advertised version, "1"."""
     check_model(name, version)
-    return Response(status_code=200 if service.ready else 503)
+    return Response(status_code=503 if await service.not_ready() else 200)
