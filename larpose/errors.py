@@ -6,6 +6,7 @@
     │   └── ChecksumMismatch  a bundle file's sha256 differs from its manifest
     ├── CheckpointError       a training checkpoint cannot be read or does not match (path)
     ├── MissingExtraError     an optional dependency group is not installed
+    ├── DistributedError      a data-parallel training process failed or diverged (its rank)
     └── UsageError            command-line flags that cannot go together (the flags)
 """
 
@@ -53,3 +54,7 @@ class MissingExtraError(LarposeError):
 
 class UsageError(LarposeError):
     """Flags that parse one by one but not together, e.g. ``--workers`` with ``--engine ray``."""
+
+
+class DistributedError(LarposeError):
+    """A rank of a data-parallel run failed, or the ranks' weights stopped agreeing."""

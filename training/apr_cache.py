@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from larpose.fsio import atomic_write_bytes
 from models.ms_transformer import MSTransformer
+from training import distributed
 from training.datasets import FrameImages, Split, inference_batches
 from training.loop import file_sha256
 from training.profiles import Profile
@@ -37,7 +38,8 @@ def compute_apr_latents(apr: MSTransformer, images: FrameImages, split: Split, b
     apr.eval()
     chunks: dict[str, list[np.ndarray]] = {k: [] for k in LATENT_KEYS + ((MEMORY_KEY,) if with_memory else ())}
     gt = torch.from_numpy(split.scene_ids)
-    for rows in tqdm(inference_batches(len(split), batch_size), desc=desc, unit="batch", leave=False):
+    for rows in tqdm(inference_batches(len(split), batch_size), desc=desc, unit="batch", leave=False,
+                     disable=not distributed.is_primary()):
         latents = apr.encode(images.test_batch(rows))
         pred = latents.scene_logp.argmax(dim=1)
         for suffix, scene in (("pred", pred), ("gt", gt[rows])):
@@ -81,15 +83,16 @@ def apr_latents(run_dir: Path, split_name: str, apr: MSTransformer, data_dir: Pa
                 profile: Profile, with_memory: bool = False) -> dict[str, np.ndarray]:
     """compute_apr_latents, cached in RUN_DIR/cache/apr_latents_<split>.pt (keyed by the APR
     checkpoint's sha256, the frames and the input size; recomputed when any differs, or without
-    the memory `with_memory` asks for)."""
-    cached = cached_apr_latents(run_dir, split_name, split, profile.image, with_memory)
-    if cached is not None:
-        return cached
-    images = FrameImages(data_dir, split.labels, profile.image)
-    latents = compute_apr_latents(apr, images, split, profile.eval_batch_size, desc=f"apr latents ({split_name})",
-                                  with_memory=with_memory)
-    write_apr_latents(run_dir, split_name, split, profile, latents)
-    return latents
+    the memory `with_memory` asks for; in a process group by rank 0, the others reading what it wrote)."""
+    with distributed.rank_zero_first():
+        cached = cached_apr_latents(run_dir, split_name, split, profile.image, with_memory)
+        if cached is not None:
+            return cached
+        images = FrameImages(data_dir, split.labels, profile.image)
+        latents = compute_apr_latents(apr, images, split, profile.eval_batch_size,
+                                      desc=f"apr latents ({split_name})", with_memory=with_memory)
+        write_apr_latents(run_dir, split_name, split, profile, latents)
+        return latents
 
 
 def cache_path(run_dir: Path, split_name: str) -> Path:
@@ -98,8 +101,12 @@ def cache_path(run_dir: Path, split_name: str) -> Path:
 
 def write_apr_latents(run_dir: Path, split_name: str, split: Split, profile: Profile,
                       latents: dict[str, np.ndarray]) -> Path:
-    """Store latents of RUN_DIR/apr.pt over `split` atomically, keyed as apr_latents reads them."""
+    """Store latents of RUN_DIR/apr.pt over `split` atomically, keyed as apr_latents reads them
+    (by rank 0 alone in a process group)."""
+    path = cache_path(run_dir, split_name)
+    if not distributed.is_primary():
+        return path
     buffer = io.BytesIO()
     key = cache_key(run_dir / "apr.pt", split, profile.image)
     torch.save(dict({k: torch.from_numpy(v) for k, v in latents.items()}, key=key), buffer)
-    return atomic_write_bytes(cache_path(run_dir, split_name), buffer.getvalue())
+    return atomic_write_bytes(path, buffer.getvalue())

@@ -1,7 +1,9 @@
 """``larpose train apr|pae|rpr|baselines|all``: the training steps (torch-free until a handler runs).
 
 ``all`` runs apr -> pae -> rpr; a stage whose final checkpoint exists is skipped (``--overwrite``
-retrains), and an interrupted stage resumes from its last completed epoch.
+retrains), and an interrupted stage resumes from its last completed epoch. ``--nproc N`` trains
+data-parallel in N processes (training.distributed; ``torchrun --nproc-per-node N -m larpose.cli
+train ...`` is the same).
 """
 
 from __future__ import annotations
@@ -28,6 +30,13 @@ def _fraction(text: str) -> float:
     return value
 
 
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive count, got {text!r}")
+    return value
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     train = subparsers.add_parser(
         "train",
@@ -45,19 +54,38 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--threads", type=int, default=None,
                        help="torch CPU threads (default: the profile's num_threads)")
     train.add_argument("--overwrite", action="store_true", help="retrain stages whose checkpoints exist")
+    train.add_argument("--nproc", type=_positive, default=1,
+                       help="data-parallel processes on this machine (torch.distributed, started by torch's "
+                            "elastic launcher; each uses --threads torch threads)")
     train.set_defaults(handler=_train)
 
 
 def _train(args: argparse.Namespace) -> int:
     if importlib.util.find_spec("torch") is None:
         raise MissingExtraError("train", "torch")
+    from training import distributed
     from training.profiles import get_profile
 
     overrides = {"seed": args.seed} if args.threads is None else {"seed": args.seed, "num_threads": args.threads}
     profile = get_profile(args.profile, **overrides)
+
     stages = CHAIN if args.stage == "all" else (args.stage,)
+    run = (stages, profile, args.data, args.out, args.subset, args.overwrite)
+    if args.nproc > 1 and not distributed.launched():
+        distributed.launch(args.nproc, _run_stages, *run, verbose=args.verbose)
+    else:  # one process, or one rank that torchrun started
+        with distributed.process_group():
+            _run_stages(*run)
+    return 0
+
+
+def _run_stages(stages: tuple[str, ...], profile, data_dir: Path, run_dir: Path, subset: float | None,
+                overwrite: bool) -> None:
+    """Train `stages` in order; rank 0 (or the only process) prints each final checkpoint's path."""
+    from training import distributed
+
     for stage in stages:
         module = importlib.import_module(f"training.train_{stage}")
-        out = module.main(profile, args.data, args.out, subset=args.subset, overwrite=args.overwrite)
-        print(out)
-    return 0
+        out = module.main(profile, data_dir, run_dir, subset=subset, overwrite=overwrite)
+        if distributed.is_primary():
+            print(out, flush=True)

@@ -25,6 +25,7 @@ from models import pose_torch
 from models.ms_transformer import MSTransformer
 from models.pae_rpr import PAERPR
 from models.pose_autoencoder import PoseAutoEncoder
+from training import distributed
 from training.apr_cache import MEMORY_KEY
 from training.datasets import FrameImages, Split, inference_batches
 
@@ -130,7 +131,8 @@ def localize_frames(apr: MSTransformer, rpr: PAERPR | None, images: FrameImages,
     keys = names + (nearest_names + [NEAREST_ROW] if with_nearest else []) + ["scene"]
     chunks: dict[str, list[np.ndarray]] = {n: [] for n in keys}
     cached = uses_cached_apr(rpr, apr_outputs)
-    for batch in tqdm(inference_batches(len(rows), batch_size), desc=desc, unit="batch", leave=False):
+    for batch in tqdm(inference_batches(len(rows), batch_size), desc=desc, unit="batch", leave=False,
+                      disable=not distributed.is_primary()):
         if cached:
             poses, scene, latents = _cached_batch(rpr, apr_outputs, rows[batch], steps)
         else:
@@ -233,7 +235,8 @@ def evaluate_retrieval_rpr(apr_estimates: dict[str, np.ndarray], relative: Relat
     Returns the query poses (N, 7)."""
     reference_rows = retrieve_nearest(apr_estimates["apr"], apr_estimates["scene"], train)
     out = []
-    for batch in tqdm(inference_batches(len(rows), batch_size), desc=desc, unit="batch", leave=False):
+    for batch in tqdm(inference_batches(len(rows), batch_size), desc=desc, unit="batch", leave=False,
+                      disable=not distributed.is_primary()):
         ref = reference_rows[batch]
         rel = relative(images.test_batch(rows[batch]), ref, train.scene_ids[ref]).double().numpy()
         out.append(refine_from_reference(train.poses[ref].astype(np.float64), rel))

@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from larpose.fsio import atomic_write_bytes
 from models.ms_transformer import MSTransformer
+from training import distributed
 from training.datasets import FrameImages, inference_batches
 
 log = logging.getLogger(__name__)
@@ -61,19 +62,21 @@ def compute_features(apr: MSTransformer, images: FrameImages, views: int, batch_
 
 def backbone_features(run_dir: Path, apr: MSTransformer, images: FrameImages, views: int,
                       batch_size: int) -> dict[str, torch.Tensor]:
-    """compute_features, cached in RUN_DIR/cache/backbone_train.pt (recomputed when the key differs)."""
+    """compute_features, cached in RUN_DIR/cache/backbone_train.pt (recomputed when the key differs;
+    in a process group by rank 0, the others reading what it wrote)."""
     path = Path(run_dir) / "cache" / "backbone_train.pt"
     key = cache_key(apr, images, views)
-    if path.is_file():
-        cached = torch.load(path, map_location="cpu", weights_only=True)
-        if cached.get("key") == key:
-            log.info("backbone features: using %s", path)
-            return cached["maps"]
-    maps = compute_features(apr, images, views, batch_size)
-    buffer = io.BytesIO()
-    torch.save({"key": key, "maps": maps}, buffer)
-    atomic_write_bytes(path, buffer.getvalue())
-    return maps
+    with distributed.rank_zero_first():
+        if path.is_file():
+            cached = torch.load(path, map_location="cpu", weights_only=True)
+            if cached.get("key") == key:
+                log.info("backbone features: using %s", path)
+                return cached["maps"]
+        maps = compute_features(apr, images, views, batch_size)
+        buffer = io.BytesIO()
+        torch.save({"key": key, "maps": maps}, buffer)
+        atomic_write_bytes(path, buffer.getvalue())
+        return maps
 
 
 def epoch_views(seed: int, epoch: int, n: int, views: int) -> np.ndarray:

@@ -29,6 +29,7 @@ from tqdm import tqdm
 from larpose.data.scene_list import SceneList
 from larpose.errors import CheckpointError
 from larpose.fsio import atomic_write_json
+from training import distributed
 from training.checkpoint import (
     check_same_dataset,
     dataset_hash,
@@ -130,7 +131,10 @@ def run_epochs(
     require grad, then the loss's. train_modules (default: [model]): put in train mode each epoch
     (every other module stays as the caller set it, e.g. frozen parts in eval mode).
     batches(epoch): that epoch's batches; step(batch, epoch): the losses of one batch.
+    In a process group (training.distributed) each rank trains on its share of every epoch's
+    batches with gradients averaged over the ranks, and only rank 0 writes.
     """
+    header = dict(header, **distributed.header_record())
     last_path = run_dir / f"{name}_last.pt"
     params = [p for p in model.parameters() if p.requires_grad] + list(loss_module.parameters())
     optimizer, scheduler = make_optimizer(params, optim)
@@ -141,6 +145,7 @@ def run_epochs(
                 or ckpt.get("parents") != header.get("parents")):
             raise CheckpointError(last_path, "holds a run with another configuration or dataset; "
                                              "pass --overwrite to restart")
+        distributed.check_resumable(ckpt, last_path)
         model.load_state_dict(ckpt["state_dict"])
         loss_module.load_state_dict(ckpt["loss_state"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -149,13 +154,15 @@ def run_epochs(
         log.info("%s: resuming after epoch %d of %d (%s)", name, start_epoch, optim.epochs, last_path)
     checkpoint = None
     for epoch in range(start_epoch, optim.epochs):
-        torch.manual_seed(epoch_torch_seed(seed, epoch))
+        torch.manual_seed(distributed.rank_seed(epoch_torch_seed(seed, epoch)))
         for module in train_modules or [model]:
             module.train()
-        epoch_batches = batches(epoch)
+        all_batches = batches(epoch)
+        epoch_batches = distributed.shard(all_batches)
         sums: dict[str, float] = {}
         start = time.perf_counter()
-        bar = tqdm(epoch_batches, desc=f"{name} {epoch + 1}/{optim.epochs}", unit="step", leave=False)
+        bar = tqdm(epoch_batches, desc=f"{name} {epoch + 1}/{optim.epochs}", unit="step", leave=False,
+                   disable=not distributed.is_primary())
         for i, batch in enumerate(bar, 1):
             scalars = step(batch, epoch)
             loss = scalars["loss"]
@@ -163,12 +170,14 @@ def run_epochs(
                 raise FloatingPointError(f"{name}: loss became {loss.item()} at epoch {epoch + 1}, step {i}")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            distributed.average_gradients(params)
             optimizer.step()
             total_steps += 1
             for key, value in scalars.items():
                 sums[key] = sums.get(key, 0.0) + float(value.detach())
             bar.set_postfix(loss=f"{sums['loss'] / i:.4f}")
         bar.close()
+        sums = distributed.mean_over_ranks(sums)
         steps = max(len(epoch_batches), 1)
         entry = {"epoch": epoch + 1, "steps": len(epoch_batches), "lr": float(optimizer.param_groups[0]["lr"]),
                  "seconds": time.perf_counter() - start}
@@ -180,7 +189,10 @@ def run_epochs(
         checkpoint = dict(header, state_dict=model.state_dict(), optimizer=optimizer.state_dict(),
                           scheduler=scheduler.state_dict(), loss_state=loss_module.state_dict(),
                           epoch=epoch + 1, step=total_steps, history=history, metrics={})
-        save_checkpoint(last_path, checkpoint)
+        checkpoint = distributed.epoch_record(checkpoint, len(all_batches), len(epoch_batches))
+        if distributed.is_primary():
+            save_checkpoint(last_path, checkpoint)
+    distributed.barrier()  # every rank returns once rank 0 has written the last epoch
     if checkpoint is None:  # every epoch was already done
         checkpoint = dict(header, state_dict=model.state_dict(), optimizer=optimizer.state_dict(),
                           scheduler=scheduler.state_dict(), loss_state=loss_module.state_dict(),
@@ -267,7 +279,10 @@ def finish_stage(run_dir: Path, name: str, result: TrainResult, metrics: dict[st
     """Write the final checkpoint (with metrics) and RUN_DIR/<name>_metrics.json; drop the
     resumable checkpoint. Returns the final checkpoint's path."""
     metrics = dict(metrics, train_history=result.history, stage_seconds=seconds)
-    final = save_checkpoint(run_dir / f"{name}.pt", dict(result.checkpoint, metrics=metrics))
-    atomic_write_json(run_dir / f"{name}_metrics.json", metrics)
-    (run_dir / f"{name}_last.pt").unlink(missing_ok=True)
+    final = run_dir / f"{name}.pt"
+    if distributed.is_primary():
+        save_checkpoint(final, dict(result.checkpoint, metrics=metrics))
+        atomic_write_json(run_dir / f"{name}_metrics.json", metrics)
+        (run_dir / f"{name}_last.pt").unlink(missing_ok=True)
+    distributed.barrier()  # the next stage's ranks read this checkpoint
     return final

@@ -356,10 +356,14 @@ def camnet_pairs_file(folder: str | Path, config: CamNetPairsConfig, seed: int, 
 def load_or_make_camnet_pairs(path: str | Path, data_dir: str | Path, labels: LabelTable, scene_list: SceneList,
                               config: CamNetPairsConfig = CamNetPairsConfig(), seed: int = 0,
                               overwrite: bool = False) -> Pairs:
-    """The cached pairs CSV at `path`, computed and written first if absent (or `overwrite`)."""
+    """The cached pairs CSV at `path`, computed and written first if absent (or `overwrite`); in a
+    process group by rank 0, the others reading what it wrote."""
+    from training import distributed  # torch; this module is numpy-only otherwise
+
     path = Path(path)
-    if path.is_file() and not overwrite:
-        return read_pairs_csv(path, labels, scene_list)
-    pairs = camnet_pairs(data_dir, labels, scene_list, Intrinsics.for_dataset(data_dir), config, seed)
-    write_pairs_csv(path, pairs, labels, scene_list)
-    return pairs
+    with distributed.rank_zero_first():
+        if path.is_file() and not (overwrite and distributed.is_primary()):
+            return read_pairs_csv(path, labels, scene_list)
+        pairs = camnet_pairs(data_dir, labels, scene_list, Intrinsics.for_dataset(data_dir), config, seed)
+        write_pairs_csv(path, pairs, labels, scene_list)
+        return pairs

@@ -25,6 +25,7 @@ from torch import nn
 from larpose.fsio import atomic_write_json
 from models.baselines import ConcatPAERPR, ImageRPR
 from models.losses import CameraPoseLoss
+from training import distributed
 from training.apr_cache import apr_latents
 from training.checkpoint import load_checkpoint
 from training.datasets import FrameImages, epoch_batches, load_dataset
@@ -120,7 +121,10 @@ def _train_all(profile: Profile, data_dir: Path, run_dir: Path, subset: float | 
         log.info("%s test: mean of medians %.3f m, %.2f deg", name, *headline(metrics["test"])[name])
         finish_stage(run_dir, name, result, metrics, time.perf_counter() - start)
         summaries.update(metrics["test"])
-    return atomic_write_json(run_dir / METRICS_FILE, {"test": summaries})
+    path = run_dir / METRICS_FILE
+    if distributed.is_primary():
+        atomic_write_json(path, {"test": summaries})
+    return path
 
 
 def _pae_config(run_dir: Path) -> dict:

@@ -1,0 +1,127 @@
+"""Data-parallel training: two gloo ranks started by torch's elastic launcher (training.distributed).
+
+The toy tests run training.loop.run_epochs in two ranks and check it against one process: the
+ranks' averaged gradients over batches 2k and 2k+1 equal one process's gradient over both (and
+not the trajectory of either rank's batches alone); a resumed two-rank run equals an uninterrupted
+one. The CLI test runs ``larpose train apr --profile smoke --nproc 2`` on the tiny dataset.
+"""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from torch import nn  # noqa: E402
+
+from larpose.errors import CheckpointError  # noqa: E402
+from training import distributed  # noqa: E402
+from training.checkpoint import load_checkpoint  # noqa: E402
+from training.datasets import epoch_batches  # noqa: E402
+from training.loop import run_epochs  # noqa: E402
+from training.profiles import OptimConfig  # noqa: E402
+
+ROWS, BATCH = 48, 4  # 12 batches an epoch; 6 steps per rank
+EPOCHS = 3
+
+
+def _toy(run_dir: Path, epochs: int, batches=None) -> dict:
+    """A toy regression stage "toy" in run_dir; returns its last checkpoint dict."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(5, 8), nn.Tanh(), nn.Linear(8, 3))
+    x = torch.randn(ROWS, 5, generator=torch.Generator().manual_seed(1))
+    y = torch.sin(x[:, :3]) + x[:, 3:4]
+    optim = OptimConfig(batch_size=BATCH, epochs=epochs, lr=0.05, lr_step_epochs=2, lr_gamma=0.5)
+
+    def step(rows, epoch):
+        return {"loss": ((model(x[rows]) - y[rows]) ** 2).mean()}
+
+    header = {"kind": "pae", "model_config": {}, "scenes": ["a"], "dataset": {"dir": "d", "hash": "h"},
+              "train_config": {"stage": {"optim": {"epochs": epochs}}}, "versions": {}}
+    result = run_epochs(run_dir=run_dir, name="toy", header=header, model=model, loss_module=nn.Module(),
+                        optim=optim, seed=3, batches=batches or (lambda e: epoch_batches(ROWS, BATCH, 3, e)),
+                        step=step)
+    return result.checkpoint
+
+
+def _two_rank_runs(root: Path) -> None:
+    """Rank work for the launcher: 3 epochs straight in root/full; 2 then 3 (resumed) in root/resumed."""
+    _toy(root / "full", EPOCHS)
+    _toy(root / "resumed", EPOCHS - 1)
+    _toy(root / "resumed", EPOCHS)
+
+
+def _merged(epoch: int) -> list[np.ndarray]:
+    """One process's batches equal to two ranks' steps: batch 2k and batch 2k+1 as one."""
+    b = epoch_batches(ROWS, BATCH, 3, epoch)
+    return [np.concatenate([b[i], b[i + 1]]) for i in range(0, len(b) - 1, 2)]
+
+
+def _max_difference(a: dict, b: dict) -> float:
+    return max(float((a[k] - b[k]).abs().max()) for k in a)
+
+
+@pytest.fixture(scope="module")
+def two_rank_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("ddp")
+    distributed.launch(2, _two_rank_runs, root)
+    return root
+
+
+def test_two_ranks_average_gradients_like_one_process_over_both_batches(two_rank_root, tmp_path):
+    two = load_checkpoint(two_rank_root / "full" / "toy_last.pt", "pae")
+    merged = _toy(tmp_path / "merged", EPOCHS, batches=_merged)
+    alone = _toy(tmp_path / "alone", EPOCHS)  # one process over the same batches, one per step
+    assert _max_difference(two["state_dict"], merged["state_dict"]) < 1e-5
+    assert _max_difference(two["state_dict"], alone["state_dict"]) > 1e-2
+    assert two["step"] == merged["step"] == EPOCHS * 6
+    assert [h["loss"] for h in two["history"]] == pytest.approx([h["loss"] for h in merged["history"]], rel=1e-5)
+    record = two["distributed"]
+    assert record["world_size"] == 2 and record["backend"] == "gloo"
+    assert record["rank_batches"] == [[0, 2, 4, 6, 8, 10], [1, 3, 5, 7, 9, 11]]
+    assert record["rank_steps"] == [6, 6]
+    assert record["rank_state_sha256"] == [distributed.state_sha256(two["state_dict"], two["loss_state"])] * 2
+
+
+def test_two_rank_run_resumes_as_one_uninterrupted(two_rank_root, tmp_path):
+    full = load_checkpoint(two_rank_root / "full" / "toy_last.pt", "pae")
+    resumed = load_checkpoint(two_rank_root / "resumed" / "toy_last.pt", "pae")
+    assert resumed["epoch"] == EPOCHS and resumed["step"] == full["step"]
+    for k, value in full["state_dict"].items():
+        torch.testing.assert_close(resumed["state_dict"][k], value, rtol=0, atol=0)
+    assert [h["loss"] for h in resumed["history"]] == [h["loss"] for h in full["history"]]
+    # One process cannot resume a two-process run: its steps would differ.
+    with pytest.raises(CheckpointError, match="trained with 2 process"):
+        _toy(two_rank_root / "full", EPOCHS + 1)
+
+
+def test_train_apr_smoke_with_two_processes(tiny_dataset, smoke_run, tmp_path):
+    from training.train_apr import load_apr
+
+    run_dir = tmp_path / "run"
+    done = subprocess.run(
+        [sys.executable, "-m", "larpose.cli", "train", "apr", "--profile", "smoke", "--data", str(tiny_dataset),
+         "--out", str(run_dir), "--nproc", "2", "--threads", "1"],
+        capture_output=True, text=True, timeout=900,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.strip().splitlines() == [str(run_dir / "apr.pt")]  # printed once, by rank 0
+    two = load_checkpoint(run_dir / "apr.pt", "apr")
+    one = load_checkpoint(smoke_run / "apr.pt", "apr")
+    record = two["distributed"]
+    assert record["world_size"] == 2
+    assert record["rank_state_sha256"] == [distributed.state_sha256(two["state_dict"], two["loss_state"])] * 2
+    assert record["rank_batches"] == [[0, 2, 4], [1, 3, 5]]  # the smoke epoch's 6 batches, split
+    assert [h["steps"] for h in two["history"]] == [3] * len(one["history"])
+    assert [h["steps"] for h in one["history"]] == [6] * len(one["history"])
+    # Loads as a one-process checkpoint does, and took another trajectory than one process.
+    assert set(two) == set(one) | {"distributed"}
+    assert {k: v.shape for k, v in two["state_dict"].items()} == {k: v.shape for k, v in one["state_dict"].items()}
+    load_apr(run_dir / "apr.pt")
+    assert _max_difference(two["state_dict"], one["state_dict"]) > 1e-4
+    assert two["metrics"]["test"] and (run_dir / "apr_metrics.json").is_file()
+    assert sorted(p.name for p in run_dir.iterdir()) == ["apr.pt", "apr_metrics.json", "cache"]
