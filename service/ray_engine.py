@@ -39,6 +39,9 @@ APP_NAME = "larpose"
 """The Serve application's name (``serve status``, ``serve.delete``)."""
 REPLICA_HEADER = "x-larpose-replica"
 """Response header naming the replica that answered (its Serve replica id)."""
+PROXY_READY_S = 30
+"""Seconds Ray's proxy may take to answer a readiness check (Ray's default 5;
+``RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S`` in the environment wins)."""
 LIGHT_REQUESTS = 2
 """Requests beyond the inference gate a replica accepts at once (health checks, metrics, the model)."""
 
@@ -202,6 +205,9 @@ def serve_ray(settings: Settings, plan: ReplicaPlan) -> int:
     from ray import serve
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no usage report sent from here
+    # Ray gives its HTTP proxy 5 s to answer a readiness check, three times, then replaces it: on a
+    # busy machine a starting proxy can need longer (seen on 2 shared cores), so allow PROXY_READY_S.
+    os.environ.setdefault("RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S", str(PROXY_READY_S))
     local = plan.address is None
     if local:
         ray.init(include_dashboard=False, logging_level=logging.WARNING, log_to_driver=True)
