@@ -100,7 +100,7 @@ def test_two_rank_run_resumes_as_one_uninterrupted(two_rank_root, tmp_path):
 
 
 def test_train_apr_smoke_with_two_processes(tiny_dataset, smoke_run, tmp_path):
-    from training.train_apr import load_apr
+    from training.checkpoint import load_model
 
     run_dir = tmp_path / "run"
     done = subprocess.run(
@@ -121,7 +121,7 @@ def test_train_apr_smoke_with_two_processes(tiny_dataset, smoke_run, tmp_path):
     # Loads as a one-process checkpoint does, and took another trajectory than one process.
     assert set(two) == set(one) | {"distributed"}
     assert {k: v.shape for k, v in two["state_dict"].items()} == {k: v.shape for k, v in one["state_dict"].items()}
-    load_apr(run_dir / "apr.pt")
+    load_model(run_dir / "apr.pt", "apr")
     assert _max_difference(two["state_dict"], one["state_dict"]) > 1e-4
     assert two["metrics"]["test"] and (run_dir / "apr_metrics.json").is_file()
     assert sorted(p.name for p in run_dir.iterdir()) == ["apr.pt", "apr_metrics.json", "cache"]
