@@ -6,17 +6,20 @@
   the same code, each process finding its rank in torchrun's environment.
 - Process group: gloo for CPU tensors, and nccl for CUDA tensors where a GPU is present
   (``cpu:gloo,cuda:nccl``); the stages train on the CPU today, so gloo carries the gradients.
-- Sampler: every rank builds the same seeded batch list of an epoch (a stage's ``batches(epoch)``)
-  and trains on every N-th batch from its rank on, the list cut to a multiple of N. An epoch sees
-  the samples a one-process epoch sees, in N times fewer optimizer steps of N batches each.
-- Gradients: averaged over the ranks after every backward pass (one all-reduce of all of them).
+- Sampler: every rank builds the same seeded batch list of an epoch (a stage's ``batches(epoch)``,
+  row indices) and trains on every N-th row of each batch from its rank on. Every rank takes every
+  step, so N processes run the recipe of one: the same batches, steps and schedule, each step's
+  arithmetic split N ways.
+- Gradients: averaged over the ranks after every backward pass (one all-reduce of all of them); with
+  equal shares that is the gradient of the whole batch's mean loss.
 - Writes and logs: rank 0 alone writes checkpoints, caches and metrics, logs at INFO and draws
   progress bars; other ranks log warnings only. A cache is built by rank 0 while the others wait
   (``rank_zero_first``), then read by all. After every epoch the ranks compare a sha256 of their
   weights; a difference stops the run. Every rank evaluates the (identical) trained model too.
 
 Resuming needs the same process count: a run's checkpoints record it (``distributed`` key), and
-a resumed run computes what an uninterrupted one with that count would.
+a resumed run computes what an uninterrupted one with that count would (each rank seeds its own
+dropout, so another count would draw other masks).
 """
 
 from __future__ import annotations
@@ -125,12 +128,15 @@ def launch(nproc: int, fn: Callable[..., T], *args: Any, verbose: bool = False) 
     return results[0]
 
 
-def shard(batches: Sequence[T]) -> list[T]:
-    """This rank's batches of an epoch: every world_size-th from its rank on, of the first
-    len - len % world_size (all ranks take the same number of steps)."""
+def shard(batches: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """This rank's share of every batch of an epoch (each batch the row indices of its samples):
+    every world_size-th row from its rank on. Every rank takes every step, so an epoch has the
+    steps, batches and learning-rate schedule of one process; a batch with fewer rows than ranks
+    is left out (no rank may take an empty step)."""
     world = world_size()
-    usable = len(batches) - len(batches) % world
-    return list(batches[rank():usable:world])
+    if world == 1:
+        return list(batches)
+    return [np.asarray(rows)[rank()::world] for rows in batches if len(rows) >= world]
 
 
 def rank_seed(seed: int) -> int:
@@ -190,21 +196,20 @@ def header_record() -> dict[str, Any]:
     return {} if world_size() == 1 else {"distributed": {"world_size": world_size(), "backend": backend()}}
 
 
-def epoch_record(checkpoint: dict[str, Any], batches_in_epoch: int, steps: int) -> dict[str, Any]:
+def epoch_record(checkpoint: dict[str, Any], batches: Sequence[np.ndarray]) -> dict[str, Any]:
     """`checkpoint` with this epoch's record of every rank in ``distributed`` (several processes):
-    ``rank_batches`` (the positions in the epoch's batch list each rank trained on), ``rank_steps``
-    and ``rank_state_sha256`` (state_sha256 of model and loss state); DistributedError if the ranks'
+    ``rank_rows`` (how many samples each rank trained on, its `batches`), ``rank_steps`` and
+    ``rank_state_sha256`` (state_sha256 of model and loss state); DistributedError if the ranks'
     weights differ."""
     if world_size() == 1:
         return checkpoint
-    usable = batches_in_epoch - batches_in_epoch % world_size()
-    own = {"batches": list(range(rank(), usable, world_size())), "steps": steps,
+    own = {"rows": int(sum(len(rows) for rows in batches)), "steps": len(batches),
            "sha256": state_sha256(checkpoint["state_dict"], checkpoint["loss_state"])}
     ranks = gather(own)
     digests = [r["sha256"] for r in ranks]
     if len(set(digests)) != 1:
         raise DistributedError(f"epoch {checkpoint['epoch']}: the ranks' weights differ ({digests})")
-    record = dict(checkpoint["distributed"], rank_batches=[r["batches"] for r in ranks],
+    record = dict(checkpoint["distributed"], rank_rows=[r["rows"] for r in ranks],
                   rank_steps=[r["steps"] for r in ranks], rank_state_sha256=digests)
     return dict(checkpoint, distributed=record)
 

@@ -3,10 +3,11 @@
 With ``APRStage.backbone == "frozen"`` the ImageNet Lite0 is not trained, so its maps of a
 training frame depend only on the frame and its augmentation. RUN_DIR/cache/backbone_train.pt
 holds, for `views` augmented versions of every training frame (train transform, seeded by
-(seed, view, row) exactly as FrameImages.train_batch with epoch = view), the two maps the
-branches read, as float16 (V, N, C, h, w). Each epoch picks one view per frame, so a step costs
-only the transformer. The key (backbone weights, frames, input config, views, seed) decides
-whether a cache is still valid.
+(seed, view, row) exactly as FrameImages.train_batch with epoch = view), the maps the stage
+reads (both branches' for "frozen"; the orientation map alone for "tune_last", whose position map
+is computed from it every step), as float16 (V, N, C, h, w). Each epoch picks one view per frame,
+so a step costs only what is trained. The key (backbone weights, frames, input config, views,
+seed, map names) decides whether a cache is still valid.
 """
 
 from __future__ import annotations
@@ -31,19 +32,22 @@ CACHE_DTYPE = torch.float16
 """Storage type of the cached maps: half the memory; the maps are BN-normalised activations."""
 
 
-def cache_key(apr: MSTransformer, images: FrameImages, views: int) -> str:
-    """sha256 of the backbone weights, the frames, the input config, the view count and the seed."""
+def cache_key(apr: MSTransformer, images: FrameImages, views: int, names: tuple[str, ...]) -> str:
+    """sha256 of the backbone weights, the frames, the input config, the view count, the seed and
+    the cached maps' names."""
     digest = hashlib.sha256()
     for name, tensor in sorted(apr.backbone.state_dict().items()):
         digest.update(name.encode() + tensor.detach().cpu().contiguous().numpy().tobytes())
     digest.update("\n".join(images.labels.img_path.tolist()).encode())
-    digest.update(repr((images.image, views, images.seed, apr.config.feature_t, apr.config.feature_rot)).encode())
+    digest.update(repr((images.image, views, images.seed, tuple(names))).encode())
     return digest.hexdigest()
 
 
 @torch.no_grad()
-def compute_features(apr: MSTransformer, images: FrameImages, views: int, batch_size: int) -> dict[str, torch.Tensor]:
-    """{map name: (views, N, C, h, w) CACHE_DTYPE} of the backbone (eval mode) over augmented frames."""
+def compute_features(apr: MSTransformer, images: FrameImages, views: int, batch_size: int,
+                     names: tuple[str, ...]) -> dict[str, torch.Tensor]:
+    """{map name: (views, N, C, h, w) CACHE_DTYPE} for `names`, of the backbone (eval mode, stopping
+    after the deepest of them) over augmented frames."""
     apr.backbone.eval()
     n = len(images.labels)
     out: dict[str, torch.Tensor] = {}
@@ -51,7 +55,7 @@ def compute_features(apr: MSTransformer, images: FrameImages, views: int, batch_
     with tqdm(total=views * len(batches), desc="backbone features", unit="batch", leave=False) as bar:
         for view in range(views):
             for rows in batches:
-                maps = apr.feature_maps(images.train_batch(rows, epoch=view))
+                maps = apr.backbone.forward_features(images.train_batch(rows, epoch=view), names)
                 for name, value in maps.items():
                     if name not in out:
                         out[name] = torch.empty((views, n, *value.shape[1:]), dtype=CACHE_DTYPE)
@@ -61,18 +65,18 @@ def compute_features(apr: MSTransformer, images: FrameImages, views: int, batch_
 
 
 def backbone_features(run_dir: Path, apr: MSTransformer, images: FrameImages, views: int,
-                      batch_size: int) -> dict[str, torch.Tensor]:
+                      batch_size: int, names: tuple[str, ...]) -> dict[str, torch.Tensor]:
     """compute_features, cached in RUN_DIR/cache/backbone_train.pt (recomputed when the key differs;
     in a process group by rank 0, the others reading what it wrote)."""
     path = Path(run_dir) / "cache" / "backbone_train.pt"
-    key = cache_key(apr, images, views)
+    key = cache_key(apr, images, views, names)
     with distributed.rank_zero_first():
         if path.is_file():
             cached = torch.load(path, map_location="cpu", weights_only=True)
             if cached.get("key") == key:
                 log.info("backbone features: using %s", path)
                 return cached["maps"]
-        maps = compute_features(apr, images, views, batch_size)
+        maps = compute_features(apr, images, views, batch_size, names)
         buffer = io.BytesIO()
         torch.save({"key": key, "maps": maps}, buffer)
         atomic_write_bytes(path, buffer.getvalue())

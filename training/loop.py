@@ -41,7 +41,7 @@ from training.profiles import OptimConfig, Profile
 
 log = logging.getLogger(__name__)
 
-StepFn = Callable[[Any, int], dict[str, torch.Tensor]]
+StepFn = Callable[[np.ndarray, int], dict[str, torch.Tensor]]
 """(batch, epoch) -> scalars; "loss" is minimised, the others are logged (epoch means)."""
 
 
@@ -117,7 +117,7 @@ def run_epochs(
     loss_module: nn.Module,
     optim: OptimConfig,
     seed: int,
-    batches: Callable[[int], Sequence[Any]],
+    batches: Callable[[int], Sequence[np.ndarray]],
     step: StepFn,
     train_modules: Sequence[nn.Module] | None = None,
 ) -> TrainResult:
@@ -129,9 +129,10 @@ def run_epochs(
     learnable weights saved as "loss_state". The optimizer updates the parameters of `model` that
     require grad, then the loss's. train_modules (default: [model]): put in train mode each epoch
     (every other module stays as the caller set it, e.g. frozen parts in eval mode).
-    batches(epoch): that epoch's batches; step(batch, epoch): the losses of one batch.
-    In a process group (training.distributed) each rank trains on its share of every epoch's
-    batches with gradients averaged over the ranks, and only rank 0 writes.
+    batches(epoch): that epoch's batches, each the row indices of its samples; step(rows, epoch):
+    the losses of one batch. In a process group (training.distributed) each rank trains on its
+    share of the rows of every batch, with gradients averaged over the ranks, so N processes take
+    the steps one process takes; only rank 0 writes.
     """
     header = dict(header, **distributed.header_record())
     last_path = run_dir / f"{name}_last.pt"
@@ -162,8 +163,8 @@ def run_epochs(
         start = time.perf_counter()
         bar = tqdm(epoch_batches, desc=f"{name} {epoch + 1}/{optim.epochs}", unit="step", leave=False,
                    disable=not distributed.is_primary())
-        for i, batch in enumerate(bar, 1):
-            scalars = step(batch, epoch)
+        for i, rows in enumerate(bar, 1):
+            scalars = step(rows, epoch)
             loss = scalars["loss"]
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"{name}: loss became {loss.item()} at epoch {epoch + 1}, step {i}")
@@ -188,7 +189,7 @@ def run_epochs(
         checkpoint = dict(header, state_dict=model.state_dict(), optimizer=optimizer.state_dict(),
                           scheduler=scheduler.state_dict(), loss_state=loss_module.state_dict(),
                           epoch=epoch + 1, step=total_steps, history=history, metrics={})
-        checkpoint = distributed.epoch_record(checkpoint, len(all_batches), len(epoch_batches))
+        checkpoint = distributed.epoch_record(checkpoint, epoch_batches)
         if distributed.is_primary():
             save_checkpoint(last_path, checkpoint)
     distributed.barrier()  # every rank returns once rank 0 has written the last epoch

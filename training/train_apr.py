@@ -8,6 +8,7 @@ RUN_DIR/apr_metrics.json and RUN_DIR/cache/apr_latents_test.pt.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from pathlib import Path
@@ -48,7 +49,9 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     cached = stage.backbone in ("frozen", "tune_last")
     if cached:
         frozen(model.backbone)
-        maps = backbone_features(run_dir, model, images, stage.feature_views, profile.eval_batch_size)
+        # tune_last computes the position map from the orientation map every step: only the latter is cached.
+        names = (config.feature_rot,) if stage.backbone == "tune_last" else (config.feature_t, config.feature_rot)
+        maps = backbone_features(run_dir, model, images, stage.feature_views, profile.eval_batch_size, names)
     if stage.backbone == "tune_last":
         for module in model.backbone.stages_after(config.feature_rot):
             for p in module.parameters():
@@ -57,22 +60,23 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     train_modules = [model] if stage.backbone == "finetune" else [
         module for name, module in model.named_children() if name != "backbone"]
 
-    def batches(epoch: int) -> list[tuple[np.ndarray, np.ndarray | None]]:
-        rows = epoch_batches(len(train), stage.optim.batch_size, profile.seed, epoch, stage.optim.max_steps_per_epoch)
-        views = epoch_views(profile.seed, epoch, len(train), stage.feature_views) if cached else None
-        return [(r, views) for r in rows]
+    def batches(epoch: int) -> list[np.ndarray]:
+        return epoch_batches(len(train), stage.optim.batch_size, profile.seed, epoch, stage.optim.max_steps_per_epoch)
 
-    def forward(rows: np.ndarray, views: np.ndarray | None, epoch: int):
-        if views is None:
+    @functools.lru_cache(maxsize=1)
+    def views_of_rows(epoch: int) -> np.ndarray:
+        return epoch_views(profile.seed, epoch, len(train), stage.feature_views)
+
+    def forward(rows: np.ndarray, epoch: int):
+        if not cached:
             return model(images.train_batch(rows, epoch), scenes[rows])
-        batch = batch_maps(maps, views, rows)
+        batch = batch_maps(maps, views_of_rows(epoch), rows)
         if stage.backbone == "tune_last":
             batch.update(model.backbone.features_from(config.feature_rot, batch[config.feature_rot], (config.feature_t,)))
         return model.decode(model.encode_maps(batch), scenes[rows])
 
-    def step(batch: tuple[np.ndarray, np.ndarray | None], epoch: int) -> dict[str, torch.Tensor]:
-        rows, views = batch
-        out = forward(rows, views, epoch)
+    def step(rows: np.ndarray, epoch: int) -> dict[str, torch.Tensor]:
+        out = forward(rows, epoch)
         pose_loss, l_x, l_q = loss(out.pose, poses[rows])
         nll = scene_nll_loss(out.scene_logp, scenes[rows])
         return {"loss": pose_loss + stage.scene_loss_weight * nll, "pose_loss": pose_loss, "l_x": l_x, "l_q": l_q,

@@ -13,6 +13,7 @@ RUN_DIR/baselines_metrics.json (APR alone and both baselines).
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from collections.abc import Callable
@@ -133,13 +134,16 @@ def _train(name: str, run_dir: Path, profile: Profile, model: nn.Module, loss: C
            forward: Callable[[Pairs, int], torch.Tensor], pairs: Pairs, header: dict):
     stage = profile.baselines
 
-    def batches(epoch: int) -> list[Pairs]:
+    @functools.lru_cache(maxsize=1)
+    def epoch_pairs(epoch: int) -> Pairs:
         rng = np.random.default_rng([profile.seed, epoch, 13])
-        flipped = flip_pairs(pairs, rng.random(len(pairs)) < stage.flip_probability)
-        order = epoch_batches(len(flipped), stage.optim.batch_size, profile.seed, epoch, stage.optim.max_steps_per_epoch)
-        return [flipped.select(rows) for rows in order]
+        return flip_pairs(pairs, rng.random(len(pairs)) < stage.flip_probability)
 
-    def step(batch: Pairs, epoch: int) -> dict[str, torch.Tensor]:
+    def batches(epoch: int) -> list[np.ndarray]:
+        return epoch_batches(len(pairs), stage.optim.batch_size, profile.seed, epoch, stage.optim.max_steps_per_epoch)
+
+    def step(rows: np.ndarray, epoch: int) -> dict[str, torch.Tensor]:
+        batch = epoch_pairs(epoch).select(rows)
         total, l_x, l_q = loss(forward(batch, epoch), torch.from_numpy(batch.rel).float())
         return {"loss": total, "l_x": l_x, "l_q": l_q}
 

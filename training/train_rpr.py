@@ -18,6 +18,7 @@ refinements. Writes RUN_DIR/rpr.pt (kind "pae_rpr") and RUN_DIR/rpr_metrics.json
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
 from pathlib import Path
@@ -111,6 +112,7 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     loss = CameraPoseLoss(learnable=True, s_x=stage.s_x, s_q=stage.s_q)
     images = FrameImages(data_dir, train.labels, profile.image, profile.seed)
 
+    @functools.lru_cache(maxsize=1)
     def epoch_pairs(epoch: int) -> Pairs:
         rng = np.random.default_rng([profile.seed, epoch, 11])
         parts = []
@@ -126,12 +128,12 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
         count = round(stage.perturbed_share / (1 - stage.perturbed_share) * len(camnet))
         return rng.integers(0, len(train), size=count)
 
-    def batches(epoch: int) -> list[Pairs]:
-        pairs = epoch_pairs(epoch)
-        order = epoch_batches(len(pairs), stage.optim.batch_size, profile.seed, epoch, stage.optim.max_steps_per_epoch)
-        return [pairs.select(rows) for rows in order]
+    def batches(epoch: int) -> list[np.ndarray]:
+        return epoch_batches(len(epoch_pairs(epoch)), stage.optim.batch_size, profile.seed, epoch,
+                             stage.optim.max_steps_per_epoch)
 
-    def step(batch: Pairs, epoch: int) -> dict[str, torch.Tensor]:
+    def step(rows: np.ndarray, epoch: int) -> dict[str, torch.Tensor]:
+        batch = epoch_pairs(epoch).select(rows)
         pose_b = torch.from_numpy(batch.pose_b).float()
         scene = torch.from_numpy(batch.scene_id)
         if stage.model.visual_encoder != "paper":

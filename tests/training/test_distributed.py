@@ -1,9 +1,10 @@
 """Data-parallel training: two gloo ranks started by torch's elastic launcher (training.distributed).
 
-The toy tests run training.loop.run_epochs in two ranks and check it against one process: the
-ranks' averaged gradients over batches 2k and 2k+1 equal one process's gradient over both (and
-not the trajectory of either rank's batches alone); a resumed two-rank run equals an uninterrupted
-one. The CLI test runs ``larpose train apr --profile smoke --nproc 2`` on the tiny dataset.
+The toy tests run training.loop.run_epochs in two ranks and check it against one process: each
+rank trains on half the rows of every batch, and their averaged gradients take the steps one
+process takes over the whole batches (and not those of either half alone); a resumed two-rank run
+equals an uninterrupted one. The CLI test runs ``larpose train apr --profile smoke --nproc 2`` on
+the tiny dataset and gets the one-process APR.
 """
 
 import subprocess
@@ -24,7 +25,7 @@ from training.datasets import epoch_batches  # noqa: E402
 from training.loop import run_epochs  # noqa: E402
 from training.profiles import OptimConfig  # noqa: E402
 
-ROWS, BATCH = 48, 4  # 12 batches an epoch; 6 steps per rank
+ROWS, BATCH = 48, 4  # 12 batches an epoch, 2 rows of each per rank
 EPOCHS = 3
 
 
@@ -55,10 +56,9 @@ def _two_rank_runs(root: Path) -> None:
     _toy(root / "resumed", EPOCHS)
 
 
-def _merged(epoch: int) -> list[np.ndarray]:
-    """One process's batches equal to two ranks' steps: batch 2k and batch 2k+1 as one."""
-    b = epoch_batches(ROWS, BATCH, 3, epoch)
-    return [np.concatenate([b[i], b[i + 1]]) for i in range(0, len(b) - 1, 2)]
+def _first_halves(epoch: int) -> list[np.ndarray]:
+    """Rank 0's share of every batch, trained alone."""
+    return [rows[0::2] for rows in epoch_batches(ROWS, BATCH, 3, epoch)]
 
 
 def _max_difference(a: dict, b: dict) -> float:
@@ -72,19 +72,30 @@ def two_rank_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-def test_two_ranks_average_gradients_like_one_process_over_both_batches(two_rank_root, tmp_path):
+def test_two_ranks_take_one_process_steps_over_the_whole_batches(two_rank_root, tmp_path):
     two = load_checkpoint(two_rank_root / "full" / "toy_last.pt", "pae")
-    merged = _toy(tmp_path / "merged", EPOCHS, batches=_merged)
-    alone = _toy(tmp_path / "alone", EPOCHS)  # one process over the same batches, one per step
-    assert _max_difference(two["state_dict"], merged["state_dict"]) < 1e-5
-    assert _max_difference(two["state_dict"], alone["state_dict"]) > 1e-2
-    assert two["step"] == merged["step"] == EPOCHS * 6
-    assert [h["loss"] for h in two["history"]] == pytest.approx([h["loss"] for h in merged["history"]], rel=1e-5)
+    one = _toy(tmp_path / "one", EPOCHS)
+    half = _toy(tmp_path / "half", EPOCHS, batches=_first_halves)
+    assert _max_difference(two["state_dict"], one["state_dict"]) < 1e-5
+    assert _max_difference(two["state_dict"], half["state_dict"]) > 1e-2
+    assert two["step"] == one["step"] == EPOCHS * 12
+    assert [h["loss"] for h in two["history"]] == pytest.approx([h["loss"] for h in one["history"]], rel=1e-5)
     record = two["distributed"]
     assert record["world_size"] == 2 and record["backend"] == "gloo"
-    assert record["rank_batches"] == [[0, 2, 4, 6, 8, 10], [1, 3, 5, 7, 9, 11]]
-    assert record["rank_steps"] == [6, 6]
+    assert record["rank_rows"] == [ROWS // 2, ROWS // 2]
+    assert record["rank_steps"] == [12, 12]
     assert record["rank_state_sha256"] == [distributed.state_sha256(two["state_dict"], two["loss_state"])] * 2
+
+
+def test_shard_splits_every_batch_and_leaves_out_batches_smaller_than_the_ranks(monkeypatch):
+    monkeypatch.setattr(distributed, "world_size", lambda: 2)
+    batches = [np.array([5, 1, 7, 3]), np.array([2, 0, 6]), np.array([4])]
+    monkeypatch.setattr(distributed, "rank", lambda: 0)
+    first = distributed.shard(batches)
+    monkeypatch.setattr(distributed, "rank", lambda: 1)
+    second = distributed.shard(batches)
+    assert [r.tolist() for r in first] == [[5, 7], [2, 6]]
+    assert [r.tolist() for r in second] == [[1, 3], [0]]
 
 
 def test_two_rank_run_resumes_as_one_uninterrupted(two_rank_root, tmp_path):
@@ -115,13 +126,12 @@ def test_train_apr_smoke_with_two_processes(tiny_dataset, smoke_run, tmp_path):
     record = two["distributed"]
     assert record["world_size"] == 2
     assert record["rank_state_sha256"] == [distributed.state_sha256(two["state_dict"], two["loss_state"])] * 2
-    assert record["rank_batches"] == [[0, 2, 4], [1, 3, 5]]  # the smoke epoch's 6 batches, split
-    assert [h["steps"] for h in two["history"]] == [3] * len(one["history"])
-    assert [h["steps"] for h in one["history"]] == [6] * len(one["history"])
-    # Loads as a one-process checkpoint does, and took another trajectory than one process.
+    assert record["rank_steps"] == [h["steps"] for h in one["history"]][-1:] * 2
+    assert [h["steps"] for h in two["history"]] == [h["steps"] for h in one["history"]] == [6] * len(one["history"])
+    # Loads as a one-process checkpoint does, and is the one-process APR: the smoke APR draws no dropout.
     assert set(two) == set(one) | {"distributed"}
-    assert {k: v.shape for k, v in two["state_dict"].items()} == {k: v.shape for k, v in one["state_dict"].items()}
     load_model(run_dir / "apr.pt", "apr")
-    assert _max_difference(two["state_dict"], one["state_dict"]) > 1e-4
+    assert _max_difference(two["state_dict"], one["state_dict"]) < 1e-3
+    assert [h["loss"] for h in two["history"]] == pytest.approx([h["loss"] for h in one["history"]], rel=1e-4)
     assert two["metrics"]["test"] and (run_dir / "apr_metrics.json").is_file()
     assert sorted(p.name for p in run_dir.iterdir()) == ["apr.pt", "apr_metrics.json", "cache"]

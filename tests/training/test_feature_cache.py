@@ -10,6 +10,8 @@ from training.datasets import FrameImages, load_dataset  # noqa: E402
 from training.feature_cache import CACHE_DTYPE, backbone_features, batch_maps, epoch_views  # noqa: E402
 from training.profiles import SMOKE  # noqa: E402
 
+BOTH = ("reduction_4", "reduction_3")
+
 
 @pytest.fixture
 def apr():
@@ -20,7 +22,7 @@ def apr():
 def test_cached_maps_give_the_latents_of_the_augmented_images(apr, tiny_dataset, tmp_path):
     _, train, _ = load_dataset(tiny_dataset)
     images = FrameImages(tiny_dataset, train.labels, SMOKE.image, seed=5)
-    maps = backbone_features(tmp_path, apr, images, views=2, batch_size=8)
+    maps = backbone_features(tmp_path, apr, images, views=2, batch_size=8, names=BOTH)
     assert {name: m.shape[:2] for name, m in maps.items()} == {"reduction_3": (2, len(train)),
                                                               "reduction_4": (2, len(train))}
     assert all(m.dtype == CACHE_DTYPE for m in maps.values())
@@ -35,18 +37,30 @@ def test_cached_maps_give_the_latents_of_the_augmented_images(apr, tiny_dataset,
             torch.testing.assert_close(cached.latent_q_all[i:i + 1], direct.latent_q_all, atol=2e-2, rtol=2e-2)
     # the two views are different augmentations, and a second call reads the cache file
     assert not torch.equal(maps["reduction_4"][0], maps["reduction_4"][1])
-    again = backbone_features(tmp_path, apr, images, views=2, batch_size=8)
+    again = backbone_features(tmp_path, apr, images, views=2, batch_size=8, names=BOTH)
     assert torch.equal(again["reduction_3"], maps["reduction_3"])
     assert (tmp_path / "cache" / "backbone_train.pt").is_file()
+
+
+def test_a_cache_of_the_orientation_map_alone_holds_what_the_full_cache_does(apr, tiny_dataset, tmp_path):
+    _, train, _ = load_dataset(tiny_dataset)
+    images = FrameImages(tiny_dataset, train.labels, SMOKE.image, seed=5)
+    full = backbone_features(tmp_path / "full", apr, images, views=2, batch_size=8, names=BOTH)
+    alone = backbone_features(tmp_path / "alone", apr, images, views=2, batch_size=8, names=("reduction_3",))
+    assert set(alone) == {"reduction_3"}
+    assert torch.equal(alone["reduction_3"], full["reduction_3"])
+    # the key names the maps: a cache of one map is not read as a cache of both
+    both = backbone_features(tmp_path / "alone", apr, images, views=2, batch_size=8, names=BOTH)
+    assert set(both) == {"reduction_3", "reduction_4"}
 
 
 def test_cache_is_recomputed_when_the_backbone_changes(apr, tiny_dataset, tmp_path):
     _, train, _ = load_dataset(tiny_dataset)
     images = FrameImages(tiny_dataset, train.labels, SMOKE.image)
-    first = backbone_features(tmp_path, apr, images, views=1, batch_size=8)
+    first = backbone_features(tmp_path, apr, images, views=1, batch_size=8, names=BOTH)
     with torch.no_grad():
         apr.backbone.stem[0].weight.mul_(0.5)
-    second = backbone_features(tmp_path, apr, images, views=1, batch_size=8)
+    second = backbone_features(tmp_path, apr, images, views=1, batch_size=8, names=BOTH)
     assert not torch.equal(first["reduction_4"], second["reduction_4"])
 
 
