@@ -35,6 +35,7 @@ from tqdm import tqdm
 from bench.report import write_or_print_json
 from larpose.bundle import load_manifest, write_manifest
 from larpose.data.index import load_split
+from larpose.data.labels_csv import SPLITS
 from larpose.data.scene_list import SceneList
 from larpose.metrics import pose_errors, summarize_by_scene
 from larpose.report.markdown import megabytes
@@ -162,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("bundle", type=Path, help="model bundle folder")
     parser.add_argument("--data", type=Path, required=True, help="dataset folder the bundle's models were trained on")
-    parser.add_argument("--split", choices=("test", "train"), default="test")
+    parser.add_argument("--split", choices=SPLITS, default="test")
     parser.add_argument("--iterations", type=int, default=None, help="refinement steps (default: the manifest's)")
     parser.add_argument("--compare", type=Path, default=None, help="a second bundle (e.g. int8) measured likewise")
     parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")

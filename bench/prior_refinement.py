@@ -33,6 +33,7 @@ from larpose.argtypes import integer_at_least
 from bench.report import write_or_print_json
 from larpose.bundle import load_manifest
 from larpose.data.index import load_split
+from larpose.data.labels_csv import SPLITS
 from larpose.metrics import pose_errors, rank_correlation
 from larpose.pose import join_pose, perturb_pose
 from service.pipeline import LocalizationResult, Localizer
@@ -174,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--bundle", type=Path, default=DEFAULT_BUNDLE_DIR, help="model bundle folder")
     parser.add_argument("--data", type=Path, default=None, help="dataset folder (default: the bundle's samples)")
-    parser.add_argument("--split", choices=("test", "train"), default="test")
+    parser.add_argument("--split", choices=SPLITS, default="test")
     parser.add_argument("--frames-per-scene", type=integer_at_least(1), default=50)
     parser.add_argument("--seed", type=int, default=0, help="seeds the frame draw and every perturbation")
     parser.add_argument("--threads", type=integer_at_least(1), default=1, help="onnxruntime intra-op threads")

@@ -45,6 +45,12 @@ class PAERPRConfig:
       image from PAE latents only by their content, while the relative translation is antisymmetric in them.
     - The encoder runs once per forward (the reference runs it twice, once per output token, with different
       dropout masks in training). The reference's two LayerNorms (encoder norm, then ``ln``) are kept.
+    - ``translation_residual`` (not in the reference, default off): the RPR holds a frozen copy of the APR's
+      position head (``apr_head_x``, loaded by ``training.train_rpr``), so the offset the APR implies,
+      ``delta = t_pose - apr_head_x(z_x_img)``, is known exactly instead of being learned from two latents. The
+      translation token starts from ``rel_x_token + offset_embed(delta)``, and the relative translation is
+      ``sigmoid(offset_gate(out_x)) * delta`` (how far to trust the image over the encoded pose) plus the head's
+      correction, whose last layer starts at zero.
     - Init as the reference: kaiming-normal weights on the RPR's own Linear layers (attention output and heads
       included; q/k/v projections keep Xavier), zero learned tokens.
     """
@@ -57,6 +63,7 @@ class PAERPRConfig:
     visual_encoder: Literal["shared", "paper", "tokens"] = "shared"
     norm_first: bool = False
     token_type_embedding: bool = True
+    translation_residual: bool = False
 
     def __post_init__(self) -> None:
         if self.visual_encoder not in ("shared", "paper", "tokens"):
@@ -95,10 +102,20 @@ class PAERPR(nn.Module):
         self.token_type = nn.Parameter(torch.randn(4, c.d_model) * 0.02) if c.token_type_embedding else None
         self.rel_regressor_x = PoseRegressor(c.d_model, 3)
         self.rel_regressor_q = PoseRegressor(c.d_model, 4)
+        if c.translation_residual:
+            self.apr_head_x = PoseRegressor(c.d_model, 3)
+            self.apr_head_x.requires_grad_(False)
+            self.offset_embed = nn.Linear(3, c.d_model)
+            self.offset_gate = nn.Linear(c.d_model, 1)
         for name, m in self.named_modules():
             # The reference's stock attention keeps Xavier on its packed q/k/v projection.
             if isinstance(m, nn.Linear) and not name.endswith(("q_proj", "k_proj", "v_proj")):
                 nn.init.kaiming_normal_(m.weight)
+        if c.translation_residual:  # start from the gated APR offset, no correction
+            nn.init.zeros_(self.rel_regressor_x.fc_o.weight)
+            nn.init.zeros_(self.rel_regressor_x.fc_o.bias)
+            nn.init.zeros_(self.offset_gate.weight)
+            nn.init.zeros_(self.offset_gate.bias)
         self.pae = pae
         self.visual_encoder = visual_encoder
 
@@ -123,13 +140,19 @@ class PAERPR(nn.Module):
         if self.token_type is not None:
             latents_b4d = latents_b4d + self.token_type
         b = latents_b4d.shape[0]
-        tokens_b2d = torch.cat([self.rel_x_token, self.rel_q_token], dim=0)[None].expand(b, -1, -1)
-        tokens_b6d = torch.cat([tokens_b2d, latents_b4d], dim=1)
+        x_token_bd = self.rel_x_token.expand(b, -1)
+        if self.config.translation_residual:
+            apr_offset_b3 = pose_b7[:, :3] - self.apr_head_x(z_x_img)
+            x_token_bd = x_token_bd + self.offset_embed(apr_offset_b3)
+        tokens_b6d = torch.cat([x_token_bd[:, None], self.rel_q_token[None].expand(b, -1, -1), latents_b4d], dim=1)
         if memory is None:
             out_b6d = self.ln(self.encoder(tokens_b6d))
         else:
             out_b6d = self.ln(self.encoder(tokens_b6d, memory, None, None))
-        return torch.cat([self.rel_regressor_x(out_b6d[:, 0]), self.rel_regressor_q(out_b6d[:, 1])], dim=-1)
+        t_rel_b3 = self.rel_regressor_x(out_b6d[:, 0])
+        if self.config.translation_residual:
+            t_rel_b3 = torch.sigmoid(self.offset_gate(out_b6d[:, 0])) * apr_offset_b3 + t_rel_b3
+        return torch.cat([t_rel_b3, self.rel_regressor_q(out_b6d[:, 1])], dim=-1)
 
     def refine_step_with_relative(
         self, z_x_img: torch.Tensor, z_q_img: torch.Tensor, pose_b7: torch.Tensor, scene_b: torch.Tensor,

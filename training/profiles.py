@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 from models.baselines import ConcatPAERPRConfig, ImageRPRConfig
 from models.ms_transformer import MSTransformerConfig
@@ -250,6 +250,16 @@ SMOKE = Profile(
 )
 
 PROFILES = {p.name: p for p in (SMOKE, CPU, PAPER)}
+
+
+def replace_path(obj: Any, path: str, value: Any) -> Any:
+    """A copy of the frozen dataclass `obj` with the dotted field `path` (e.g. "rpr.optim.epochs") set to
+    `value`; AttributeError for a field it does not have."""
+    head, _, rest = path.partition(".")
+    if not dataclasses.is_dataclass(obj) or head not in {f.name for f in dataclasses.fields(obj)}:
+        raise AttributeError(f"{type(obj).__name__} has no field {head!r} (override {path!r})")
+    inner = replace_path(getattr(obj, head), rest, value) if rest else value
+    return dataclasses.replace(obj, **{head: inner})
 
 
 def get_profile(name: str, **overrides) -> Profile:

@@ -45,7 +45,7 @@ from training.checkpoint import dataset_info, versions
 from training.evaluate import headline
 from larpose.provenance import file_sha256, utc_now
 from training.names import SELECTIONS
-from training.profiles import Profile, get_profile
+from training.profiles import Profile, get_profile, replace_path
 
 log = logging.getLogger(__name__)
 
@@ -91,15 +91,6 @@ class Experiment:
     def record(self) -> dict[str, Any]:
         return dict(dataclasses.asdict(self), rows=[list(r) for r in self.rows],
                     overrides={path: value for path, value in self.overrides})
-
-
-def replace_path(obj: Any, path: str, value: Any) -> Any:
-    """A copy of the frozen dataclass `obj` with the dotted field `path` set to `value`."""
-    head, _, rest = path.partition(".")
-    if not hasattr(obj, head):
-        raise AttributeError(f"{type(obj).__name__} has no field {head!r} (override {path!r})")
-    inner = replace_path(getattr(obj, head), rest, value) if rest else value
-    return dataclasses.replace(obj, **{head: inner})
 
 
 def profile_for(experiment: Experiment, base: Profile) -> Profile:

@@ -109,6 +109,8 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     rpr = PAERPR(stage.model, load_model(run_dir / "pae.pt", "pae"), visual_encoder)
     for p in rpr.pae.parameters():
         p.requires_grad_(stage.finetune_pae)
+    if stage.model.translation_residual:
+        rpr.apr_head_x.load_state_dict(apr.regressor_head_t.state_dict())
     loss = CameraPoseLoss(learnable=True, s_x=stage.s_x, s_q=stage.s_q)
     images = FrameImages(data_dir, train.labels, profile.image, profile.seed)
 

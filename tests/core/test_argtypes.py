@@ -4,7 +4,7 @@ import argparse
 
 import pytest
 
-from larpose.argtypes import integer_at_least, positive_float
+from larpose.argtypes import fraction, integer_at_least, positive_float
 
 
 def test_integer_at_least():
@@ -23,11 +23,20 @@ def test_positive_float():
             positive_float(text)
 
 
+def test_fraction():
+    assert fraction("0.3") == 0.3 and fraction("1") == 1.0
+    for text in ("0", "1.5", "nan", "most"):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected a fraction in \\(0, 1\\]"):
+            fraction(text)
+
+
 def test_commands_refuse_a_zero_count():
     from larpose.cli import main
 
     for argv in (["export", "run", "--out", "b", "--iterations", "0"], ["bench", "--repeats", "0"],
-                 ["reproduce", "--data", "d", "--out", "o", "--seeds", "0"]):
+                 ["reproduce", "--data", "d", "--out", "o", "--seeds", "0"],
+                 ["train", "all", "--data", "d", "--out", "o", "--nproc", "0"],
+                 ["train", "all", "--data", "d", "--out", "o", "--set", "epochs"]):
         with pytest.raises(SystemExit) as exit_info:
             main(argv)
         assert exit_info.value.code == 2, argv

@@ -34,13 +34,17 @@ def _inputs(apr: MSTransformer, b: int, seed: int) -> dict[str, tuple[torch.Tens
                                              pose, scene)}
 
 
-@pytest.mark.parametrize("name", ["apr", "refine_step"])
-def test_exported_graph_matches_eager_at_other_batch_sizes(name, tmp_path):
+@pytest.mark.parametrize("name,residual", [("apr", False), ("refine_step", False), ("refine_step", True)],
+                         ids=["apr", "refine_step", "refine_step-translation_residual"])
+def test_exported_graph_matches_eager_at_other_batch_sizes(name, residual, tmp_path):
     torch.manual_seed(0)
     config = MSTransformerConfig.cpu(SCENES, pretrained_backbone=False, enc_layers_t=1, dec_layers_t=1,
                                      enc_layers_rot=1, dec_layers_rot=1)
     apr = MSTransformer(config).eval()
-    rpr = PAERPR(PAERPRConfig(num_layers=1), PoseAutoEncoder(PAEConfig(SCENES))).eval()
+    rpr = PAERPR(PAERPRConfig(num_layers=1, translation_residual=residual), PoseAutoEncoder(PAEConfig(SCENES))).eval()
+    if residual:  # past the zero init, so the gate, the correction and the APR head all reach the output
+        torch.nn.init.normal_(rpr.offset_gate.weight, std=0.1)
+        torch.nn.init.normal_(rpr.rel_regressor_x.fc_o.weight, std=0.02)
     module = build_graphs(apr, rpr)[name]
     path = export_graph(module, name, _inputs(apr, 2, 0)[name], tmp_path / f"{name}.onnx", "shared")
     session = cpu_session(path, threads=1)

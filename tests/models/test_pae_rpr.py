@@ -141,3 +141,19 @@ def test_apr_memory_holds_both_branches_tokens(tiny_apr_config, images):
         latents = apr.encode(images)
     side = images.shape[-1]
     assert latents.memory.shape == (2, (side // 16) ** 2 + (side // 8) ** 2, 256)
+
+
+def test_translation_residual_starts_halfway_between_the_encoded_pose_and_the_apr_position():
+    """At init the gate is 1/2 and the correction 0: the refined position is the midpoint of the encoded pose's
+    and the one the frozen APR head reads from the image latent; the head takes no gradient."""
+    rpr = _rpr(translation_residual=True)
+    z_x, z_q, pose, scene = _inputs(b=4)
+    with torch.no_grad():
+        refined = rpr.refine_step(z_x, z_q, pose, scene)
+        apr_position = rpr.apr_head_x(z_x)
+    torch.testing.assert_close(refined[:, :3], (pose[:, :3] + apr_position) / 2, rtol=1e-5, atol=1e-5)
+    assert not any(p.requires_grad for p in rpr.apr_head_x.parameters())
+    rel = rpr.relative(z_x, z_q, pose, scene)
+    rel[:, :3].sum().backward()
+    assert rpr.offset_gate.weight.grad is not None and rpr.offset_embed.weight.grad is not None
+    assert all(p.grad is None for p in rpr.apr_head_x.parameters())

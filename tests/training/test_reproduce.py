@@ -19,7 +19,7 @@ from larpose.cli import main as cli_main  # noqa: E402
 from larpose.report import figures, reproduction  # noqa: E402
 from training import experiments_cli, reproduce, runtime  # noqa: E402
 from training.checkpoint import load_checkpoint  # noqa: E402
-from training.profiles import CPU, SMOKE  # noqa: E402
+from training.profiles import CPU, SMOKE, replace_path  # noqa: E402
 
 CHECKPOINTS = ("apr.pt", "pae.pt", "rpr.pt")
 
@@ -68,11 +68,11 @@ def test_plan_covers_every_table_and_maps_no_op_variants_to_the_base_run():
 
 def test_replace_path_sets_nested_fields_and_rejects_unknown_ones():
     epochs = CPU.rpr.optim.epochs + 1
-    profile = reproduce.replace_path(CPU, "rpr.optim.epochs", epochs)
+    profile = replace_path(CPU, "rpr.optim.epochs", epochs)
     assert profile.rpr.optim.epochs == epochs
     assert dataclasses.replace(profile, rpr=CPU.rpr) == CPU  # nothing else changed
     with pytest.raises(AttributeError, match="no field 'layer'"):
-        reproduce.replace_path(CPU, "rpr.model.layer", 3)
+        replace_path(CPU, "rpr.model.layer", 3)
 
 
 def test_selection_pulls_in_the_runs_it_starts_from():

@@ -236,3 +236,21 @@ def test_rpr_fitted_to_validation_errors_needs_a_validation_split(smoke_run, tin
     profile = _variant(rpr={"pairs": "perturbed", "perturbation": PerturbationConfig(source="fit_val")})
     with pytest.raises(ValueError, match="needs a validation split"):
         train_rpr.main(profile, tiny_dataset, run)
+
+
+def test_cli_set_trains_a_profile_variant_and_records_it(smoke_run, tiny_dataset, tmp_path, capsys):
+    """``--set`` overrides dotted profile fields (a literal, or the text itself); the residual RPR trains
+    with the APR's position head copied in and frozen. An unknown field is a one-line usage error."""
+    run = _run_with_parents(smoke_run, tmp_path, "apr", "pae")
+    args = ["train", "rpr", "--data", str(tiny_dataset), "--profile", "smoke", "--out", str(run)]
+    assert cli_main(args + ["--set", "rpr.model.translation_residual=True", "--set", "rpr.optim.epochs=2",
+                            "--set", "rpr.pairs=perturbed"]) == 0
+    stage = load_checkpoint(run / "rpr.pt", "pae_rpr")["train_config"]["stage"]
+    assert stage["model"]["translation_residual"] is True and stage["optim"]["epochs"] == 2
+    assert stage["pairs"] == "perturbed"
+    rpr, apr = load_model(run / "rpr.pt", "pae_rpr"), load_model(run / "apr.pt", "apr")
+    for name, value in apr.regressor_head_t.state_dict().items():
+        torch.testing.assert_close(rpr.apr_head_x.state_dict()[name], value, rtol=0, atol=0)
+    capsys.readouterr()
+    assert cli_main(args + ["--set", "rpr.model.layers=3"]) == 1
+    assert "--set rpr.model.layers=3: PAERPRConfig has no field 'layers'" in capsys.readouterr().err
