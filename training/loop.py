@@ -88,10 +88,12 @@ def resume_key(train_config: dict[str, Any]) -> dict[str, Any]:
 
 
 def frozen(module: nn.Module) -> nn.Module:
-    """`module` with every parameter's requires_grad off (the optimizer of run_epochs skips them)."""
+    """`module` in eval mode (batch-norm statistics fixed, no dropout) with every parameter's
+    requires_grad off (the optimizer of run_epochs skips them). run_epochs leaves it in eval mode
+    unless it is one of the `train_modules`."""
     for p in module.parameters():
         p.requires_grad_(False)
-    return module
+    return module.eval()
 
 
 def run_stage(name: str, profile: Profile, data_dir: str | Path, run_dir: str | Path,

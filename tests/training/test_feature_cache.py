@@ -82,17 +82,25 @@ def test_frozen_backbone_is_not_trained(smoke_run):
 
 
 def test_tune_last_trains_only_the_stages_past_the_orientation_map(tiny_dataset, tmp_path):
+    """Also when the backbone cache already exists (read from the file, as a second rank or a rerun
+    does, so nothing in the process puts the backbone in eval mode on the way)."""
     import dataclasses
+    import shutil
 
     from training import train_apr
     from training.checkpoint import load_checkpoint
 
     profile = dataclasses.replace(SMOKE, apr=dataclasses.replace(SMOKE.apr, backbone="tune_last"))
-    state = load_checkpoint(train_apr.main(profile, tiny_dataset, tmp_path / "run"))["state_dict"]
+    first = train_apr.main(profile, tiny_dataset, tmp_path / "run")
+    (tmp_path / "rerun").mkdir()
+    shutil.copytree(tmp_path / "run" / "cache", tmp_path / "rerun" / "cache")
+    rerun = train_apr.main(profile, tiny_dataset, tmp_path / "rerun")
     fresh = MSTransformer.build(SMOKE.apr.model_config(2)).state_dict()
     tuned = ("backbone.stages.3.", "backbone.stages.4.")  # reduction_3 is the output of stages.2
-    changed = {k for k in state if k.startswith("backbone.") and not torch.equal(state[k], fresh[k])}
-    assert changed and all(k.startswith(tuned) for k in changed)
-    assert not any("running" in k for k in changed)
-    assert any(k.startswith("backbone.stages.3.") for k in changed) and any(
-        k.startswith("backbone.stages.4.") for k in changed)
+    for path in (first, rerun):
+        state = load_checkpoint(path)["state_dict"]
+        changed = {k for k in state if k.startswith("backbone.") and not torch.equal(state[k], fresh[k])}
+        assert changed and all(k.startswith(tuned) for k in changed)
+        assert not any("running" in k or "num_batches_tracked" in k for k in changed)
+        assert any(k.startswith("backbone.stages.3.") for k in changed) and any(
+            k.startswith("backbone.stages.4.") for k in changed)
