@@ -7,7 +7,8 @@ every checkpoint as ``train_config``.
 - ``smoke``: tiny inputs and a handful of steps; trains every stage on a tiny dataset in about a
   minute (the tests use it).
 - ``cpu``: sized so apr + pae + rpr train on the default rendered benchmark (7 scenes x 32 training
-  walks, 7,168 frames at 320x240) within 90 minutes on two cores (timings in the training report).
+  walks, 7,168 frames at 320x240) within 90 minutes on two cores with ``--nproc 2`` (74 minutes
+  measured, backbone cache included; one process takes about 1.4x as long).
 - ``paper``: the paper's recipe (224 crop from 256, 6/6 layers, batch 8, Adam 1e-4 eps 1e-10
   wd 1e-4, StepLR 10/0.1, 30 epochs; RPR 2 layers on CamNet pairs, its own fine-tuned MS-Transformer).
 """
@@ -201,7 +202,9 @@ CPU = Profile(
     # frame, and the orientation map pooled to 64 tokens buy about 5x the epochs in the same time. Training the
     # stages past the orientation map (the position map's) on the cached maps costs ~1.5x a frozen step and
     # measured better on the validation split: 0.492 m / 10.60 deg against 0.567 m / 10.98 deg frozen (12 epochs);
-    # 24 epochs (x0.1 after 18) reached 0.444 m / 9.49 deg.
+    # 24 epochs (x0.1 after 18) reached 0.444 m / 9.49 deg, and 0.417 m / 8.85 deg with the backbone's batch-norm
+    # statistics really fixed (reports/recipe-variants.md). `larpose train all --nproc 2` (two one-thread processes,
+    # the same steps) trains it in about 75 minutes on two cores.
     apr=APRStage(optim=OptimConfig(batch_size=16, epochs=24, lr=2e-4, lr_step_epochs=18), layers=2,
                  backbone="tune_last", feature_views=4, rot_pool=2),
     pae=PAEStage(optim=OptimConfig(batch_size=64, epochs=40, lr=1e-3, lr_step_epochs=30)),

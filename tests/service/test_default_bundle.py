@@ -47,11 +47,13 @@ def test_default_bundle_localizes_its_samples_consistently_with_its_manifest():
         t_est = np.array([get(r).position_m for _, r in results])
         q_est = np.array([get(r).quaternion_wxyz for _, r in results])
         pos_m, rot_deg = pose_errors(t_est, q_est, t_gt, q_gt)
-        figures = manifest.metrics["methods"][name]["all"]
-        # Seven samples against 3,500 test frames: the sample median lies within a factor of 3 of the
-        # split's median (a preprocessing or scene-order bug puts it at room scale, several metres).
-        assert np.median(pos_m) < 3 * figures["median_position_m"], (name, pos_m)
-        assert np.median(rot_deg) < 3 * figures["median_orientation_deg"], (name, rot_deg)
+        figures, chance = manifest.metrics["methods"][name]["all"], manifest.metrics["methods"]["chance"]["all"]
+        # Seven samples (the middle frame of each scene's test frames, where its second walk starts)
+        # against 3,500 test frames: their median may be a few times the split's, but a preprocessing or
+        # scene-order bug puts it at the chance error (the training centroid) or beyond, at room scale.
+        assert np.median(pos_m) < 0.75 * chance["median_position_m"], (name, pos_m)
+        assert np.median(rot_deg) < 0.5 * chance["median_orientation_deg"], (name, rot_deg)
+        assert np.median(pos_m) < 4 * figures["median_position_m"], (name, pos_m)
 
 
 def test_default_bundle_apr_only_equals_the_start_of_refinement():
