@@ -55,6 +55,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--nproc", type=integer_at_least(1), default=1,
                        help="data-parallel processes on this machine (torch.distributed, started by torch's "
                             "elastic launcher; each uses --threads torch threads)")
+    train.add_argument("--rpr-data", type=Path, default=None,
+                       help="dataset of the same scenes whose training frames the RPR trains on instead of the "
+                            "APR's (walks the APR never saw: their latents carry the errors of new images)")
     train.add_argument("--set", dest="overrides", type=_override, action="append", default=[],
                        metavar="FIELD=VALUE", help="set a profile field, dotted (repeatable), e.g. rpr.optim.epochs=12")
     train.set_defaults(handler=_train)
@@ -75,7 +78,7 @@ def _train(args: argparse.Namespace) -> int:
             raise UsageError(f"--set {path}={value!r}: {exc}") from None
 
     stages = CHAIN if args.stage == "all" else (args.stage,)
-    run = (stages, profile, args.data, args.out, args.subset, args.overwrite)
+    run = (stages, profile, args.data, args.out, args.subset, args.overwrite, args.rpr_data)
     if args.nproc > 1 and not distributed.launched():
         distributed.launch(args.nproc, _run_stages, *run, verbose=args.verbose)
     else:  # one process, or one rank that torchrun started
@@ -85,12 +88,13 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _run_stages(stages: tuple[str, ...], profile, data_dir: Path, run_dir: Path, subset: float | None,
-                overwrite: bool) -> None:
+                overwrite: bool, rpr_data: Path | None) -> None:
     """Train `stages` in order; rank 0 (or the only process) prints each final checkpoint's path."""
     from training import distributed
 
     for stage in stages:
         module = importlib.import_module(f"training.train_{stage}")
-        out = module.main(profile, data_dir, run_dir, subset=subset, overwrite=overwrite)
+        extra = {"rpr_data": rpr_data} if stage == "rpr" else {}
+        out = module.main(profile, data_dir, run_dir, subset=subset, overwrite=overwrite, **extra)
         if distributed.is_primary():
             print(out, flush=True)

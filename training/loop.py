@@ -98,12 +98,14 @@ def frozen(module: nn.Module) -> nn.Module:
 
 def run_stage(name: str, profile: Profile, data_dir: str | Path, run_dir: str | Path,
               train: Callable[[Profile, Path, Path, float | None], Path], *, subset: float | None,
-              overwrite: bool, parents: Sequence[str] = ()) -> Path:
-    """A stage's ``main``: RUN_DIR/<name>.pt as it is when finished with this configuration, data
-    and parent checkpoints (existing_final), else `train(profile, data_dir, run_dir, subset)` under
-    the profile's torch thread count. Returns the final checkpoint's path."""
+              overwrite: bool, parents: Sequence[str] = (), extra_config: dict[str, Any] | None = None) -> Path:
+    """A stage's ``main``: RUN_DIR/<name>.pt as it is when finished with this configuration (the
+    train config plus `extra_config`), data and parent checkpoints (existing_final), else
+    `train(profile, data_dir, run_dir, subset)` under the profile's torch thread count. Returns the
+    final checkpoint's path."""
     data_dir, run_dir = Path(data_dir), Path(run_dir)
-    kept = existing_final(run_dir, name, overwrite, train_config(profile, name, subset), data_dir, parents=parents)
+    config = train_config(profile, name, subset, extra_config)
+    kept = existing_final(run_dir, name, overwrite, config, data_dir, parents=parents)
     if kept is not None:
         return kept
     with torch_threads(profile.num_threads):
@@ -202,9 +204,11 @@ def run_epochs(
     return TrainResult(checkpoint, history, start_epoch)
 
 
-def train_config(profile: Profile, stage: str, subset: float | None) -> dict[str, Any]:
-    """The checkpoint's train_config: the profile's shared settings and this stage's config."""
-    return {
+def train_config(profile: Profile, stage: str, subset: float | None,
+                 extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The checkpoint's train_config: the profile's shared settings, this stage's config and `extra`
+    (what else a stage was trained from, such as the RPR's own frames)."""
+    return (extra or {}) | {
         "profile": profile.name,
         "seed": profile.seed,
         "subset": subset,

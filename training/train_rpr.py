@@ -28,7 +28,9 @@ import torch
 
 from models.losses import CameraPoseLoss
 from models.pae_rpr import PAERPR
-from training.checkpoint import load_model
+from larpose.data.index import load_split
+from larpose.data.scene_list import SceneList
+from training.checkpoint import dataset_info, load_model
 from training.datasets import FrameImages, Split, epoch_batches, load_dataset
 from training.evaluate import headline, localize_frames, score
 from training.loop import finish_stage, frozen, parent_record, run_epochs, run_stage, stage_header, train_config
@@ -69,27 +71,49 @@ def perturbation_for(config: PerturbationConfig, latents: dict[str, np.ndarray],
     )
 
 
+def rpr_frames(frames_dir: Path, scene_list: SceneList) -> Split:
+    """The training split of `frames_dir`, which must hold the scenes of `scene_list` in that order."""
+    names = list(SceneList.for_dataset(frames_dir).names)
+    if names != list(scene_list.names):
+        raise ValueError(f"RPR frames {frames_dir} hold scenes {names}, the APR's dataset {list(scene_list.names)}")
+    return Split.of(load_split(frames_dir, "train"), scene_list)
+
+
 def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset: float | None = None,
-         overwrite: bool = False) -> Path:
-    return run_stage(NAME, profile, data_dir, run_dir, _train, subset=subset, overwrite=overwrite,
-                     parents=("apr", "pae"))
+         overwrite: bool = False, rpr_data: str | Path | None = None) -> Path:
+    """Train the RPR on the APR's training frames, or with `rpr_data` on that dataset's training
+    frames (walks of the same scenes the APR never saw, so that their latents carry the errors of
+    new images); validated and tested on `data_dir`."""
+    frames = None if rpr_data is None else Path(rpr_data)
+    return run_stage(NAME, profile, data_dir, run_dir, functools.partial(_train, frames_dir=frames), subset=subset,
+                     overwrite=overwrite, parents=("apr", "pae"), extra_config=frames_config(frames))
 
 
-def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None) -> Path:
+def frames_config(frames_dir: Path | None) -> dict | None:
+    """The train-config entry of the RPR's own frames (none when it trains on the APR's)."""
+    return None if frames_dir is None else {"frames": dataset_info(frames_dir)}
+
+
+def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None, frames_dir: Path | None) -> Path:
     start = time.perf_counter()
+    config = train_config(profile, NAME, subset, frames_config(frames_dir))
     stage = profile.rpr
     scene_list, train, val, test = load_dataset(data_dir, subset, profile.seed, with_val=True)
     parents = parent_record(run_dir, "apr", "pae", data_dir=data_dir, scene_list=scene_list)
+    if frames_dir is None:
+        frames_dir, frames_name = data_dir, "train"
+    else:
+        train, frames_name = rpr_frames(frames_dir, scene_list), "rpr_frames"
     apr = frozen(load_model(run_dir / "apr.pt", "apr"))
     tokens = stage.model.uses_memory
     latents = {k: torch.from_numpy(v)
-               for k, v in apr_latents(run_dir, "train", apr, data_dir, train, profile, with_memory=tokens).items()}
+               for k, v in apr_latents(run_dir, frames_name, apr, frames_dir, train, profile, with_memory=tokens).items()}
 
     camnet = None
     pairs_file = None
     if stage.pairs in ("camnet", "both"):
         pairs_file = camnet_pairs_file(run_dir / "pairs", stage.camnet, profile.seed, train.labels)
-        camnet = load_or_make_camnet_pairs(pairs_file, data_dir, train.labels, scene_list, stage.camnet, profile.seed)
+        camnet = load_or_make_camnet_pairs(pairs_file, frames_dir, train.labels, scene_list, stage.camnet, profile.seed)
         log.info("rpr: %d CamNet pairs (%s)", len(camnet), pairs_file)
         if len(camnet) == 0 and stage.pairs == "camnet":
             raise ValueError(f"no CamNet pair passed the overlap rule ({pairs_file}); use pairs 'perturbed' or 'both'")
@@ -112,7 +136,7 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     if stage.model.translation_residual:
         rpr.apr_head_x.load_state_dict(apr.regressor_head_t.state_dict())
     loss = CameraPoseLoss(learnable=True, s_x=stage.s_x, s_q=stage.s_q)
-    images = FrameImages(data_dir, train.labels, profile.image, profile.seed)
+    images = FrameImages(frames_dir, train.labels, profile.image, profile.seed)
 
     @functools.lru_cache(maxsize=1)
     def epoch_pairs(epoch: int) -> Pairs:
@@ -150,7 +174,7 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     components = {"pae": dataclasses.asdict(rpr.pae.config),
                   "visual_encoder": dataclasses.asdict(visual_encoder.config) if visual_encoder is not None else None}
     header = stage_header(
-        "pae_rpr", stage.model, scene_list, data_dir, train_config(profile, NAME, subset), parents=parents,
+        "pae_rpr", stage.model, scene_list, data_dir, config, parents=parents,
         components=components,
         perturbation=dataclasses.asdict(perturbation) if perturbation is not None else None,
         pairs_file=pairs_file.name if pairs_file is not None else None,

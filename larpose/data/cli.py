@@ -1,4 +1,5 @@
-"""`larpose data synth|index`: render the offline benchmark, index a 7Scenes-layout folder."""
+"""`larpose data synth|index|combine|coverage|map`: render the offline benchmark, index or combine
+7Scenes-layout folders, score their coverage, add a scene map to a bundle."""
 
 from __future__ import annotations
 
@@ -52,6 +53,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     index.add_argument("--overwrite", action="store_true", help="rewrite existing label files")
     index.set_defaults(handler=_index)
 
+    combine = sub.add_parser(
+        "combine",
+        help="a dataset with the training walks of others added (same scenes and intrinsics), indexed",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    combine.add_argument("base", type=Path, help="dataset whose training, validation and test walks are kept")
+    combine.add_argument("extra", type=Path, nargs="+", help="datasets whose training walks are added")
+    combine.add_argument("--out", type=Path, required=True, help="dataset folder to write")
+    combine.add_argument("--overwrite", action="store_true", help="replace an existing folder")
+    combine.set_defaults(handler=_combine)
+
     cover = sub.add_parser(
         "coverage",
         help="chance, oracle nearest view and coverage of a dataset's val/test frames by its training frames",
@@ -102,6 +114,13 @@ def _index(args: argparse.Namespace) -> int:
 
     out = main(args.dataset_dir, overwrite=args.overwrite)
     print(out)
+    return 0
+
+
+def _combine(args: argparse.Namespace) -> int:
+    from larpose.data.combine import main
+
+    print(main(args.base, args.extra, args.out, overwrite=args.overwrite))
     return 0
 
 

@@ -23,6 +23,7 @@ from training.datasets import load_dataset  # noqa: E402
 from training.evaluate import evaluate_pae  # noqa: E402
 from training.profiles import SMOKE  # noqa: E402
 from training.apr_cache import apr_latents  # noqa: E402
+from tests.training.conftest import build_dataset  # noqa: E402
 
 STAGE_KINDS = {"apr": "apr", "pae": "pae", "rpr": "pae_rpr", "image_rpr": "image_rpr",
                "concat_pae_rpr": "concat_pae_rpr"}
@@ -254,3 +255,40 @@ def test_cli_set_trains_a_profile_variant_and_records_it(smoke_run, tiny_dataset
     capsys.readouterr()
     assert cli_main(args + ["--set", "rpr.model.layers=3"]) == 1
     assert "--set rpr.model.layers=3: PAERPRConfig has no field 'layers'" in capsys.readouterr().err
+
+
+def test_rpr_trains_on_frames_the_apr_never_saw(smoke_run, tiny_dataset, tmp_path, capsys):
+    """``--rpr-data``: the RPR's pairs, latents and fitted perturbation come from another dataset of the
+    same scenes (its own latent cache), the checkpoint records that dataset, and a checkpoint trained
+    on other frames is not kept."""
+    from dataclasses import asdict
+
+    from larpose.data.scene_list import SceneList
+    from training.train_rpr import perturbation_for, rpr_frames
+
+    frames_dir = build_dataset(tmp_path / "walks", seed=5)
+    run = _run_with_parents(smoke_run, tmp_path, "apr", "pae")
+    args = ["train", "rpr", "--data", str(tiny_dataset), "--profile", "smoke", "--out", str(run),
+            "--set", "rpr.pairs=perturbed"]
+    assert cli_main(args + ["--rpr-data", str(frames_dir)]) == 0
+    ckpt = load_checkpoint(run / "rpr.pt", "pae_rpr")
+    assert ckpt["train_config"]["frames"]["hash"] == dataset_labels_hash(frames_dir) != dataset_labels_hash(tiny_dataset)
+    assert ckpt["dataset"]["hash"] == dataset_labels_hash(tiny_dataset)
+
+    apr = load_model(run / "apr.pt", "apr")
+    frames = rpr_frames(frames_dir, SceneList.for_dataset(tiny_dataset))
+    assert (run / "cache" / "apr_latents_rpr_frames.pt").is_file()
+    fitted = perturbation_for(SMOKE.rpr.perturbation, apr_latents(run, "rpr_frames", apr, frames_dir, frames, SMOKE),
+                              frames)
+    train = load_dataset(tiny_dataset)[1]
+    on_train = perturbation_for(SMOKE.rpr.perturbation, apr_latents(run, "train", apr, tiny_dataset, train, SMOKE),
+                                train)
+    assert ckpt["perturbation"] == asdict(fitted) != asdict(on_train)
+
+    capsys.readouterr()
+    assert cli_main(args) == 1  # the same settings on the APR's own frames: another configuration
+    assert "rpr.pt: was trained with another configuration" in capsys.readouterr().err
+
+    SceneList(("shelf", "aisle")).write(frames_dir / "scenes.json")
+    with pytest.raises(ValueError, match="hold scenes"):
+        rpr_frames(frames_dir, SceneList.for_dataset(tiny_dataset))
