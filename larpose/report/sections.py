@@ -38,6 +38,13 @@ def missing(section: str) -> list[str]:
     return [f"_Not run yet: `larpose reproduce --data DIR --out OUT --only {section}`._", ""]
 
 
+def opening(results: Results, section: str, title: str, intro: str = "") -> tuple[list[str], dict | None]:
+    """A section's heading (and intro paragraph) and its main result; without one, the lines say so."""
+    lines = [f"## {title}", ""] + ([intro, ""] if intro else [])
+    result = results.row(section, "main")
+    return (lines + missing(section) if result is None else lines), result
+
+
 def setup_section(results: Results) -> list[str]:
     lines = ["## Setup", ""]
     if results.invocations:
@@ -91,13 +98,13 @@ def setup_section(results: Results) -> list[str]:
 
 
 def table1_section(results: Results) -> tuple[list[str], list[Finding]]:
-    lines = ["## Table 1: image-based vs PAE-based relative pose regression", "",
-             "Both regress the relative pose from the query to the training frame whose pose is nearest the APR "
-             "estimate, once (the paper's protocol). Ours use an EfficientNet-Lite0 backbone; mean over scenes "
-             "of the per-scene median errors (the paper's Table 1 reports medians on 7Scenes).", ""]
-    result = results.row("table1", "main")
+    lines, result = opening(
+        results, "table1", "Table 1: image-based vs PAE-based relative pose regression",
+        "Both regress the relative pose from the query to the training frame whose pose is nearest the APR "
+        "estimate, once (the paper's protocol). Ours use an EfficientNet-Lite0 backbone; mean over scenes "
+        "of the per-scene median errors (the paper's Table 1 reports medians on 7Scenes).")
     if result is None:
-        return lines + missing("table1"), []
+        return lines, []
     image, pae, apr = (baseline_headline(result, m) for m in ("image_rpr", "concat_pae_rpr", "apr"))
     rows = [["Lite0 (ours)", ours(image), ours(pae), ours(apr)]]
     rows += [[f"{k} (paper)", paper(v[0]), paper(v[1]), "0.18 m / 7.28° (MS-Transformer)"]
@@ -196,10 +203,9 @@ def table2_section(results: Results) -> tuple[list[str], list[Finding]]:
 
 
 def figure_section(results: Results) -> tuple[list[str], list[Finding]]:
-    lines = ["## Figure: per-scene cumulative error distributions", ""]
-    result = results.row("figure", "main")
+    lines, result = opening(results, "figure", "Figure: per-scene cumulative error distributions")
     if result is None:
-        return lines + missing("figure"), []
+        return lines, []
     method = refined_method(result)
     run_dir = results.out_dir / RUNS_DIR / result["experiment"]["name"]
     frames_csv = run_dir / result["eval"]["frames_csv"]
@@ -231,13 +237,13 @@ def figure_section(results: Results) -> tuple[list[str], list[Finding]]:
 
 
 def table3_section(results: Results) -> tuple[list[str], list[Finding]]:
-    lines = ["## Table 3: iterations and the nearest-training-pose start", "",
-             "From the APR estimate (no database) or from the training pose nearest the APR estimate (normalised "
-             "position distance + normalised quaternion distance within the estimated scene, as the reference's "
-             "get_closest_sample; needs the training poses as a database).", ""]
-    result = results.row("table3", "main")
+    lines, result = opening(
+        results, "table3", "Table 3: iterations and the nearest-training-pose start",
+        "From the APR estimate (no database) or from the training pose nearest the APR estimate (normalised "
+        "position distance + normalised quaternion distance within the estimated scene, as the reference's "
+        "get_closest_sample; needs the training poses as a database).")
     if result is None:
-        return lines + missing("table3"), []
+        return lines, []
     n = result["eval"]["iterations"]
     methods = result["eval"]["methods"]
     rows = [["APR estimate alone", "N", ours(mean_of_medians(result, APR_METHOD)), "0.18 m / 7.28°"],
