@@ -11,6 +11,9 @@ CameraPoseLoss(s_x, s_q).
 - ``visual_encoder="tokens"``: as "shared", with the cached image tokens of the training images too.
 - ``visual_encoder="paper"``: the RPR owns a copy of the APR, fine-tuned jointly on augmented images.
 
+``rpr_data`` (``--rpr-data``): the pairs and the latents they read come from another dataset's training
+walks of the same scenes (RUN_DIR/cache/apr_latents_rpr_frames.pt), recorded as train_config["frames"].
+
 Evaluated with ``training.evaluate.localize_frames``: the APR alone, then 1..eval_iterations
 refinements. Writes RUN_DIR/rpr.pt (kind "pae_rpr") and RUN_DIR/rpr_metrics.json.
 """
@@ -89,7 +92,7 @@ def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset:
                      overwrite=overwrite, parents=("apr", "pae"), extra_config=frames_config(frames))
 
 
-def frames_config(frames_dir: Path | None) -> dict | None:
+def frames_config(frames_dir: Path | None) -> dict[str, dict[str, str]] | None:
     """The train-config entry of the RPR's own frames (none when it trains on the APR's)."""
     return None if frames_dir is None else {"frames": dataset_info(frames_dir)}
 
