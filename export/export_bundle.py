@@ -6,7 +6,7 @@
    at opset ``OPSET``: static H = W = the training profile's crop, a dynamic "batch" dimension, the
    weights inside each .onnx file (one file per graph, no external data).
 3. Check every graph under onnxruntime against torch on the sample images (``CHECK_RTOL``,
-   ``CHECK_ATOL``, the parity test's per-graph tolerance); a mismatch fails the export.
+   ``CHECK_ATOL``); a mismatch fails the export.
    refine_unrolled.onnx chains `unroll` copies of refine_step.onnx (export.unroll) and is checked
    against refine_step run `unroll` times under onnxruntime, same tolerances.
 4. Copy a few test-split images per scene into samples/ with their ground truth, write the scenes'

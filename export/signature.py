@@ -11,10 +11,12 @@ import onnx
 from larpose.bundle import TensorSpec
 from larpose.errors import BundleError
 
-CHECK_RTOL, CHECK_ATOL = 1e-3, 1e-5
+CHECK_RTOL, CHECK_ATOL = 1e-3, 5e-5
 """How far a graph's outputs may differ from what they are checked against (torch, or refine_step's
-steps for refine_unrolled): |got - want| <= CHECK_ATOL + CHECK_RTOL * |want|, the parity test's
-per-graph tolerance."""
+steps for refine_unrolled) at export: |got - want| <= CHECK_ATOL + CHECK_RTOL * |want|. The absolute
+part, 0.05 mm or 5e-5 of a quaternion, is for outputs near zero: the 48-walk default model's APR
+differs from torch by up to 2.0e-5 there (float32 sums in another order). The parity tests hold
+their smaller test models to 1e-5."""
 
 _ONNX_DTYPES = {onnx.TensorProto.FLOAT: "float32", onnx.TensorProto.INT64: "int64"}
 

@@ -164,13 +164,18 @@ def main(run_dir: str | Path, data_dir: str | Path, *, iterations: int = 3, spli
          out: str | Path | None = None, threads: int | None = None, batch_size: int | None = None,
          frames_from: str | Path | None = None) -> Path:
     """Evaluate RUN_DIR on `split` of DIR (or of `frames_from`, a folder of the same scenes, e.g.
-    held-out test walks; DIR stays the training data); returns the summary JSON's path."""
+    held-out test walks; DIR stays the training data) into `out` (default RUN_DIR/eval, or
+    RUN_DIR/eval-<frames_from's name>, so held-out figures never replace the split's own); returns
+    the summary JSON's path."""
     if iterations < 0:
         raise ValueError(f"iterations must be >= 0, got {iterations}")
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     run_dir, data_dir = Path(run_dir), Path(data_dir)
-    out_dir = Path(out) if out is not None else run_dir / "eval"
+    if out is not None:
+        out_dir = Path(out)
+    else:
+        out_dir = run_dir / ("eval" if frames_from is None else f"eval-{Path(frames_from).resolve().name}")
     start = time.perf_counter()
     scene_list = SceneList.for_dataset(data_dir)
     run = load_run(run_dir, data_dir, scene_list, with_rpr=iterations > 0)

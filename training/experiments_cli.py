@@ -23,7 +23,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "eval",
         help="score a trained run on a split: APR, refinements, nearest-training-pose start",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        description="Writes RUN_DIR/eval/<split>_frames.csv and <split>_summary.json (or into --out).",
+        description="Writes RUN_DIR/eval/<split>_frames.csv and <split>_summary.json (with --frames-from DIR: "
+                    "RUN_DIR/eval-<DIR's name>/; or into --out).",
     )
     evaluate.add_argument("run_dir", type=Path, help="training run folder (apr.pt, pae.pt, rpr.pt)")
     evaluate.add_argument("--data", type=Path, required=True, help="dataset folder the run was trained on")
@@ -33,7 +34,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--frames-from", type=Path, default=None, metavar="DIR",
                           help="take the split's frames from DIR instead (e.g. a held-out --splits test --seed N "
                                "render of the same scenes); --data still names the training data")
-    evaluate.add_argument("--out", type=Path, default=None, help="output folder (default RUN_DIR/eval)")
+    evaluate.add_argument("--out", type=Path, default=None,
+                          help="output folder (default RUN_DIR/eval; with --frames-from, RUN_DIR/eval-<its folder name>)")
     evaluate.add_argument("--threads", type=integer_at_least(1), default=None,
                           help="torch CPU threads (default: torch's)")
     evaluate.add_argument("--batch-size", type=integer_at_least(1), default=None,

@@ -6,9 +6,10 @@ every checkpoint as ``train_config``.
 
 - ``smoke``: tiny inputs and a handful of steps; trains every stage on a tiny dataset in about a
   minute (the tests use it).
-- ``cpu``: sized so apr + pae + rpr train on the default rendered benchmark (7 scenes x 32 training
-  walks, 7,168 frames at 320x240) within 90 minutes on two cores with ``--nproc 2`` (74 minutes
-  measured, backbone cache included; one process takes about 1.4x as long).
+- ``cpu``: sized so apr + pae + rpr train on the default bundle's data (the rendered benchmark's 7
+  scenes x 32 training walks plus 16 more a scene, 10,752 frames at 320x240) within 90 minutes on
+  two cores with ``--nproc 2`` (about 77 minutes measured, backbone cache included; one process
+  takes about 1.4x as long).
 - ``paper``: the paper's recipe (224 crop from 256, 6/6 layers, batch 8, Adam 1e-4 eps 1e-10
   wd 1e-4, StepLR 10/0.1, 30 epochs; RPR 2 layers on CamNet pairs, its own fine-tuned MS-Transformer).
 """
@@ -203,9 +204,11 @@ CPU = Profile(
     # stages past the orientation map (the position map's) on the cached maps costs ~1.5x a frozen step and
     # measured better on the validation split: 0.492 m / 10.60 deg against 0.567 m / 10.98 deg frozen (12 epochs);
     # 24 epochs (x0.1 after 18) reached 0.444 m / 9.49 deg, and 0.417 m / 8.85 deg with the backbone's batch-norm
-    # statistics really fixed (reports/recipe-variants.md). `larpose train all --nproc 2` (two one-thread processes,
-    # the same steps) trains it in about 75 minutes on two cores.
-    apr=APRStage(optim=OptimConfig(batch_size=16, epochs=24, lr=2e-4, lr_step_epochs=18), layers=2,
+    # statistics really fixed. The same steps over 48 walks instead of 32 (16 epochs, x0.1 after 12) reached
+    # 0.346 m / 8.42 deg (reports/recipe-variants.md): coverage, not steps, is what the APR lacked. On the
+    # 32-walk benchmark alone, --set apr.optim.epochs=24 --set apr.optim.lr_step_epochs=18 gives those steps.
+    # `larpose train all --nproc 2` (two one-thread processes, the same steps) trains it in about 77 minutes.
+    apr=APRStage(optim=OptimConfig(batch_size=16, epochs=16, lr=2e-4, lr_step_epochs=12), layers=2,
                  backbone="tune_last", feature_views=4, rot_pool=2),
     pae=PAEStage(optim=OptimConfig(batch_size=64, epochs=40, lr=1e-3, lr_step_epochs=30)),
     # RPR on cached latents: 91 ms per step of 64 with one thread, 6 x 400 steps ~ 3.6 min; CamNet pairs of the

@@ -192,3 +192,20 @@ def test_eval_of_the_apr_alone_needs_no_rpr(smoke_run, tiny_dataset, tmp_path):
     apr = json.loads((smoke_run / "apr_metrics.json").read_text())["test"]["apr"]
     assert summary["methods"]["apr"]["mean_of_medians"] == pytest.approx(apr["mean_of_medians"])
     assert (tmp_path / "out" / "test_frames.csv").is_file()
+
+
+def test_held_out_frames_are_scored_into_their_own_folder(smoke_run, tiny_dataset, tmp_path):
+    """--frames-from DIR writes RUN_DIR/eval-<DIR's name>/, so the split's own figures stay."""
+    from tests.training.conftest import build_dataset
+
+    held_out = build_dataset(tmp_path / "held-out", seed=9)
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(smoke_run / "apr.pt", run / "apr.pt")
+    own = json.loads(evaluate_run.main(run, tiny_dataset, iterations=0, threads=1).read_text())
+    path = evaluate_run.main(run, tiny_dataset, iterations=0, threads=1, frames_from=held_out)
+    assert path == run / "eval-held-out" / "test_summary.json"
+    other = json.loads(path.read_text())
+    assert other["frames_dir"] == str(held_out) and own["frames_dir"] == str(tiny_dataset)
+    assert json.loads((run / "eval" / "test_summary.json").read_text()) == own
+    assert other["methods"]["apr"]["mean_of_medians"] != own["methods"]["apr"]["mean_of_medians"]
