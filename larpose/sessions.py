@@ -1,7 +1,7 @@
 """onnxruntime sessions as the service runs them, for every caller that runs a bundle's graphs
 (the service, the benchmarks, the run's runtime figures), so their timings are the service's.
 
-Options: ``intra_op_num_threads`` = the caller's count (the service: physical cores // workers),
+Options: ``intra_op_num_threads`` = the caller's count (the service: physical cores // workers - 1, at least 1),
 because the default pins one thread per physical core of the host and several workers would
 oversubscribe; ``inter_op_num_threads`` = 1 and ``ORT_SEQUENTIAL`` (the graphs are chains, parallel
 mode only adds threads); ``ORT_ENABLE_ALL`` graph optimisations; thread spinning off, so idle pools

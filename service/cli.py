@@ -32,7 +32,7 @@ _FLAGS = (
     ("--host", "host", str, "interface to listen on (0.0.0.0 for all)"),
     ("--port", "port", int, "TCP port"),
     ("--workers", "workers", int, "uvicorn worker processes"),
-    ("--threads", "threads", int, "onnxruntime intra-op threads per session (default: physical cores // workers)"),
+    ("--threads", "threads", int, "onnxruntime intra-op threads per session (default: physical cores // workers - 1, at least 1)"),
     ("--max-body-bytes", "max_body_bytes", int, "largest request body in bytes"),
     ("--header-timeout", "header_timeout_s", float, "seconds for a request's line and headers"),
     ("--body-timeout", "body_timeout_s", float, "seconds for a request's whole body"),

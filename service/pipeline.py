@@ -12,7 +12,7 @@ the steps of one call share its time evenly in ``StageTimings.refine_ms``. The s
 pose) is reported with a ``converged`` flag by a ``ConvergenceRule``.
 
 One session per graph, created once, after any worker fork, with ``larpose.sessions``' options
-(intra-op threads = the caller's count; Settings: physical cores // workers).
+(intra-op threads = the caller's count; Settings: physical cores // workers - 1, at least 1).
 The batch dimension is dynamic (a batch of B images runs each graph once with B rows); the
 image size is static (crop_size square).
 

@@ -30,7 +30,7 @@ class Settings(BaseSettings):
     workers: int = Field(default=1, ge=1, description="uvicorn worker processes, each with its own sessions")
     threads: int | None = Field(
         default=None, ge=1,
-        description="onnxruntime intra-op threads per session; default physical cores // workers",
+        description="onnxruntime intra-op threads per session; default physical cores // workers - 1, at least 1",
     )
     max_body_bytes: int = Field(default=10 * 1024 * 1024, ge=1, description="largest request body, bytes")
     header_timeout_s: float = Field(
@@ -85,11 +85,13 @@ class Settings(BaseSettings):
         return ConvergenceRule(max_step_m=self.converged_max_step_m, max_step_deg=self.converged_max_step_deg)
 
     def intra_op_threads(self) -> int:
-        """`threads`, or max(1, physical cores // workers) (onnxruntime ignores OMP_NUM_THREADS)."""
+        """`threads`, or max(1, physical cores // workers - 1) (onnxruntime ignores OMP_NUM_THREADS). One
+        core is left to the event loop, decoding and the client: on the 2-core reference machine one
+        intra-op thread answers 16-20 % faster than two at batch 1, interleaved (int8 bundle)."""
         if self.threads is not None:
             return self.threads
         cores = psutil.cpu_count(logical=False) or os.cpu_count() or 1
-        return max(1, cores // self.workers)
+        return max(1, cores // self.workers - 1)
 
     def is_loopback(self) -> bool:
         """Whether `host` is a loopback interface only (no other machine can connect)."""

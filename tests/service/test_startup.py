@@ -69,4 +69,8 @@ def test_settings_from_environment(monkeypatch, tmp_path):
     assert settings.benchmark_token.get_secret_value() == "t" and "t'" not in repr(settings)
     assert Settings(workers=4, threads=None).intra_op_threads() >= 1
     assert Settings(threads=3).intra_op_threads() == 3
+    monkeypatch.setattr("service.settings.psutil.cpu_count", lambda logical=True: 8)
+    assert [Settings(workers=w).intra_op_threads() for w in (1, 2, 4, 8)] == [7, 3, 1, 1]  # a core left over
+    monkeypatch.setattr("service.settings.psutil.cpu_count", lambda logical=True: 2)
+    assert Settings().intra_op_threads() == 1
     assert not Settings(host="0.0.0.0").is_loopback() and Settings(host="::1").is_loopback()
