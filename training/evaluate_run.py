@@ -182,8 +182,7 @@ def main(run_dir: str | Path, data_dir: str | Path, *, iterations: int = 3, spli
     splits = dict(zip(SPLITS, load_dataset(data_dir, run.subset, run.seed, with_val=True)[1:]))
     frames_dir = Path(frames_from) if frames_from is not None else data_dir
     if frames_from is not None:
-        if SceneList.for_dataset(frames_dir).names != scene_list.names:
-            raise DatasetFormatError(frames_dir / "scenes.json", f"lists other scenes than {data_dir}")
+        scene_list.check_dataset(frames_dir, data_dir)
         splits[split] = Split.of(load_split(frames_dir, split), scene_list)
     train, frames = splits["train"], splits[split]
     if len(frames) == 0:

@@ -76,9 +76,7 @@ def perturbation_for(config: PerturbationConfig, latents: dict[str, np.ndarray],
 
 def rpr_frames(frames_dir: Path, scene_list: SceneList) -> Split:
     """The training split of `frames_dir`, which must hold the scenes of `scene_list` in that order."""
-    names = list(SceneList.for_dataset(frames_dir).names)
-    if names != list(scene_list.names):
-        raise ValueError(f"RPR frames {frames_dir} hold scenes {names}, the APR's dataset {list(scene_list.names)}")
+    scene_list.check_dataset(frames_dir, "the APR's dataset")
     return Split.of(load_split(frames_dir, "train"), scene_list)
 
 
@@ -88,18 +86,17 @@ def main(profile: Profile, data_dir: str | Path, run_dir: str | Path, *, subset:
     frames (walks of the same scenes the APR never saw, so that their latents carry the errors of
     new images); validated and tested on `data_dir`."""
     frames = None if rpr_data is None else Path(rpr_data)
-    return run_stage(NAME, profile, data_dir, run_dir, functools.partial(_train, frames_dir=frames), subset=subset,
-                     overwrite=overwrite, parents=("apr", "pae"), extra_config=frames_config(frames))
+    # The train-config entry of the RPR's own frames (none when it trains on the APR's).
+    extra_config = None if frames is None else {"frames": dataset_info(frames)}
+    return run_stage(NAME, profile, data_dir, run_dir,
+                     functools.partial(_train, frames_dir=frames, extra_config=extra_config), subset=subset,
+                     overwrite=overwrite, parents=("apr", "pae"), extra_config=extra_config)
 
 
-def frames_config(frames_dir: Path | None) -> dict[str, dict[str, str]] | None:
-    """The train-config entry of the RPR's own frames (none when it trains on the APR's)."""
-    return None if frames_dir is None else {"frames": dataset_info(frames_dir)}
-
-
-def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None, frames_dir: Path | None) -> Path:
+def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None, frames_dir: Path | None,
+           extra_config: dict[str, dict[str, str]] | None) -> Path:
     start = time.perf_counter()
-    config = train_config(profile, NAME, subset, frames_config(frames_dir))
+    config = train_config(profile, NAME, subset, extra_config)
     stage = profile.rpr
     scene_list, train, val, test = load_dataset(data_dir, subset, profile.seed, with_val=True)
     parents = parent_record(run_dir, "apr", "pae", data_dir=data_dir, scene_list=scene_list)
@@ -109,8 +106,8 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
         train, frames_name = rpr_frames(frames_dir, scene_list), "rpr_frames"
     apr = frozen(load_model(run_dir / "apr.pt", "apr"))
     tokens = stage.model.uses_memory
-    latents = {k: torch.from_numpy(v)
-               for k, v in apr_latents(run_dir, frames_name, apr, frames_dir, train, profile, with_memory=tokens).items()}
+    cached = apr_latents(run_dir, frames_name, apr, frames_dir, train, profile, with_memory=tokens)
+    latents = {k: torch.from_numpy(v) for k, v in cached.items()}
 
     camnet = None
     pairs_file = None

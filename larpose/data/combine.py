@@ -29,8 +29,7 @@ def main(base_dir: str | Path, extra_dirs: list[str | Path], out_dir: str | Path
     intrinsics = Intrinsics.read(base_dir / INTRINSICS_FILE)
     extras = [Path(d) for d in extra_dirs]
     for extra in extras:
-        if SceneList.for_dataset(extra).names != scene_list.names:
-            raise DatasetFormatError(extra / SCENES_FILE, f"scenes differ from {base_dir}'s {list(scene_list.names)}")
+        scene_list.check_dataset(extra, base_dir)
         if Intrinsics.read(extra / INTRINSICS_FILE) != intrinsics:
             raise DatasetFormatError(extra / INTRINSICS_FILE, f"intrinsics differ from {base_dir}'s")
     with atomic_dir(out_dir, overwrite) as tmp:
@@ -43,20 +42,18 @@ def main(base_dir: str | Path, extra_dirs: list[str | Path], out_dir: str | Path
 
 
 def _combine_scene(scene: str, base_dir: Path, extras: list[Path], out_dir: Path) -> None:
-    sources = [("train", base_dir), *(("train", extra) for extra in extras), ("val", base_dir), ("test", base_dir)]
-    numbers: dict[str, list[int]] = {split: [] for split in SPLIT_FILES}
+    held_out = ("val", "test") if (base_dir / scene / SPLIT_FILES["val"]).is_file() else ("test",)
+    sources = [("train", base_dir), *(("train", extra) for extra in extras), *((s, base_dir) for s in held_out)]
+    numbers: dict[str, list[int]] = {split: [] for split in ("train", *held_out)}
+    number = 0
     for split, dataset in sources:
-        split_file = dataset / scene / SPLIT_FILES[split]
-        if split == "val" and not split_file.is_file():
-            continue
-        for sequence in read_split_file(split_file):
-            number = sum(map(len, numbers.values())) + 1
+        for sequence in read_split_file(dataset / scene / SPLIT_FILES[split]):
+            number += 1
             shutil.copytree(dataset / scene / sequence_dir_name(sequence), out_dir / scene / sequence_dir_name(number),
                             copy_function=_link_or_copy)
             numbers[split].append(number)
     for split, sequences in numbers.items():
-        if split != "val" or (base_dir / scene / SPLIT_FILES["val"]).is_file():
-            write_split_file(out_dir / scene / SPLIT_FILES[split], sequences)
+        write_split_file(out_dir / scene / SPLIT_FILES[split], sequences)
 
 
 def _link_or_copy(src: str, dst: str) -> str:

@@ -71,6 +71,15 @@ class SceneList:
         """The scene list of a dataset folder, ``DIR/scenes.json``."""
         return cls.read(Path(dataset_dir) / SCENES_FILE)
 
+    def check_dataset(self, dataset_dir: str | Path, reference: str | Path) -> None:
+        """DatasetFormatError (naming DIR/scenes.json) unless the dataset folder lists exactly these
+        scenes in this order (its scene ids are this list's); `reference` names where they come from."""
+        names = SceneList.for_dataset(dataset_dir).names
+        if names != self.names:
+            raise DatasetFormatError(
+                Path(dataset_dir) / SCENES_FILE,
+                f"scenes differ: these walks hold scenes {list(names)}, {reference} {list(self.names)}")
+
 
 def _names_problem(names: tuple[str, ...] | list[str]) -> str | None:
     """Why `names` is not a valid scene list, or None."""

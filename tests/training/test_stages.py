@@ -14,7 +14,7 @@ torch = pytest.importorskip("torch")
 
 from larpose.cli import build_parser  # noqa: E402
 from larpose.cli import main as cli_main  # noqa: E402
-from larpose.errors import CheckpointError, MissingExtraError  # noqa: E402
+from larpose.errors import CheckpointError, DatasetFormatError, MissingExtraError  # noqa: E402
 from models.pose_autoencoder import PoseAutoEncoder  # noqa: E402
 from training import train_apr, train_pae  # noqa: E402
 from larpose.provenance import dataset_labels_hash  # noqa: E402
@@ -290,5 +290,5 @@ def test_rpr_trains_on_frames_the_apr_never_saw(smoke_run, tiny_dataset, tmp_pat
     assert "rpr.pt: was trained with another configuration" in capsys.readouterr().err
 
     SceneList(("shelf", "aisle")).write(frames_dir / "scenes.json")
-    with pytest.raises(ValueError, match="hold scenes"):
+    with pytest.raises(DatasetFormatError, match="hold scenes"):
         rpr_frames(frames_dir, SceneList.for_dataset(tiny_dataset))
