@@ -45,10 +45,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     bench.add_argument("--threads", type=integer_at_least(1), default=None,
                        help="onnxruntime / torch intra-op threads (default: the service's, physical cores)")
     bench.add_argument("--quick", action="store_true", help="small counts: a check that runs in a minute or so")
+    bench.add_argument("--report-only", action="store_true",
+                       help="measure nothing: judge the targets again and rewrite the report from OUT/bench.json")
     bench.set_defaults(handler=_bench)
 
 
 def _bench(args: argparse.Namespace) -> int:
+    if args.report_only:
+        from bench.measure import rewrite_report
+
+        print(rewrite_report(args.out) / "bench.md")
+        return 0
     for extra, module in (("serve", "onnxruntime"), ("serve", "fastapi"), ("serve", "uvicorn"),
                           ("serve", "pydantic_settings"), ("serve", "multipart"), ("serve", "psutil"),
                           ("dev", "httpx")):

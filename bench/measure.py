@@ -42,7 +42,8 @@ from bench.machine import describe_machine, load_average
 from bench.sessions import GraphSessions, localizer_timings
 from bench.timing import Bench, time_interleaved
 from larpose.bundle import BundleManifest, Sample, load_manifest
-from larpose.errors import BundleError
+from larpose.errors import BundleError, UsageError
+from larpose.fsio import read_json
 from larpose.provenance import utc_now
 from larpose.pose import orientation_error_deg, position_error_m
 from larpose.preprocess import preprocess_image
@@ -405,9 +406,8 @@ def derive(results: dict[str, Any]) -> dict[str, Any]:
         sweep = {(r["pipeline"], r["threads"]): r["stages"]["total"]["p50_ms"] for r in eager["thread_sweep"]}
         d["eager_vs_ort_same_threads"] = {str(t): sweep[("eager", t)] / sweep[("onnxruntime", t)]
                                           for e, t in sweep if e == "eager"}
-        if eager["served"] is not None:
-            d["eager_vs_served_total"] = (torch_case["stages"]["total"]["p50_ms"]
-                                          / eager["served"]["stages"]["total"]["p50_ms"])
+        served = ort_case if eager["served"] is None else eager["served"]  # None: the float32 bundle is served
+        d["eager_vs_served_total"] = torch_case["stages"]["total"]["p50_ms"] / served["stages"]["total"]["p50_ms"]
     int8 = results["int8"]
     if int8["status"] == "measured":
         n = int8["iterations"]
@@ -417,6 +417,25 @@ def derive(results: dict[str, Any]) -> dict[str, Any]:
     d["models_mb"] = megabytes(results["bundle"]["models_bytes"])
     d["models_vs_paper_size"] = d["models_mb"] / results["paper"]["model_size_mb"]
     return d
+
+
+def rewrite_report(out_dir: str | Path) -> Path:
+    """The report of the run in OUT_DIR/bench.json again, its figures kept and re-derived, its targets judged anew
+    (after a change to a target or to the report); returns `out_dir`."""
+    from bench.report import write_report
+    from bench.targets import evaluate_targets
+
+    out_dir = Path(out_dir)
+    path = out_dir / "bench.json"
+    if not path.is_file():
+        raise UsageError(f"--report-only: {path}: no benchmark results to report (run `larpose bench --out {out_dir}`)")
+    results = read_json(path)
+    if results.get("schema_version") != SCHEMA_VERSION:
+        raise UsageError(f"--report-only: {path}: schema version {results.get('schema_version')!r}, this benchmark "
+                         f"writes {SCHEMA_VERSION}; measure again")
+    results["derived"] = derive(results)
+    results["targets"] = evaluate_targets(results)
+    return write_report(results, out_dir)
 
 
 def main(config: BenchConfig, bundle_dir: str | Path, out_dir: str | Path, run_dir: str | Path | None = None,

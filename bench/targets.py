@@ -142,8 +142,6 @@ def _explain_eager(results: Results) -> str:
             f"counts: {same}. Per stage (eager / onnxruntime): {stages}. In the naive flow (the image encoded "
             f"again every iteration) eager PyTorch is {d['eager_naive_vs_ort_naive_total']:.2f}x onnxruntime's "
             f"naive flow and {d['eager_naive_vs_ort_encode_once_total']:.2f}x the service pipeline")
-    if "eager_vs_served_total" in d:
-        text += f"; the served int8 bundle is {d['eager_vs_served_total']:.2f}x faster than eager float32 torch"
     text += (f". Accuracy cost: float32 onnxruntime is eager torch's pipeline (largest pose difference "
              f"{eager['parity_max_abs']['encode_once']:.1e})")
     int8 = results["int8"]
@@ -160,6 +158,32 @@ def _explain_eager(results: Results) -> str:
                  "its time goes into convolutions and matrix products that both engines run with optimised CPU "
                  "kernels; what onnxruntime removes (Python dispatch per op, unfused small ops) weighs more in "
                  f"the small refine_step graph ({d['eager_vs_ort_stage']['refine_step']:.2f}x)")
+    return text + "."
+
+
+def _served_ratio(results: Results) -> float | None:
+    return results["derived"].get("eager_vs_served_total")
+
+
+def _explain_served(results: Results) -> str:
+    eager = results["eager"]
+    if eager["status"] != "measured":
+        return eager["note"]
+    n, d = eager["iterations"], results["derived"]
+    torch_total = next(c for c in eager["cases"] if c["iterations"] == n)["stages"]["total"]["p50_ms"]
+    if eager["served"] is None:
+        return (f"The served bundle is the float32 one: its figure is the float32 line's "
+                f"({torch_total:.2f} ms eager against {torch_total / d['eager_vs_served_total']:.2f} ms).")
+    text = (f"p50 end to end with {n} iterations, timed interleaved with the float32 line's runs: eager float32 "
+            f"torch {torch_total:.2f} ms, the served int8 bundle at the service's thread count "
+            f"{eager['served']['stages']['total']['p50_ms']:.2f} ms")
+    int8 = results["int8"]
+    if int8["status"] == "measured":
+        deviation = int8["deviation_from_fp32"]
+        text += (f". Accuracy cost of int8 over float32: the pose moves by a median "
+                 f"{sorted(x['position_m'] for x in deviation)[len(deviation) // 2] * 100:.1f} cm / "
+                 f"{sorted(x['orientation_deg'] for x in deviation)[len(deviation) // 2]:.2f} deg over the "
+                 f"{len(deviation)} samples (each bundle's test-split figures: its manifest's metrics)")
     return text + "."
 
 
@@ -228,8 +252,10 @@ TARGETS = (
            "(with 3 iterations)", 0.03, "x APR p50", "lower", _iteration_ratio, _explain_iteration),
     Target("apr3_vs_apr", "APR + 3 iterations at most 1.15x APR alone, end to end (p50)", 1.15, "x", "lower",
            _e2e_ratio, _explain_e2e),
-    Target("ort_vs_eager", "onnxruntime at least 2x faster than eager PyTorch on the same float32 pipeline (p50)",
-           2.0, "x", "higher", _eager_ratio, _explain_eager),
+    Target("served_vs_eager", "the served pipeline (the benchmarked bundle, int8 or float32) at least 2x faster "
+           "than eager PyTorch on the float32 pipeline (p50)", 2.0, "x", "higher", _served_ratio, _explain_served),
+    Target("ort_vs_eager", "float32 onnxruntime at least 2x faster than eager PyTorch on the same float32 pipeline "
+           "(p50), reported beside the served line", 2.0, "x", "higher", _eager_ratio, _explain_eager),
     Target("http_overhead_png", "HTTP overhead at most 2 ms at p50 for a PNG (HTTP p50 minus in-process p50 from "
            "the same decoded image, concurrency 1)", 2.0, "ms", "lower", _http_overhead("png"), _explain_http("png")),
     Target("http_overhead_jpeg", "HTTP overhead at most 2 ms at p50 for a 320x240 JPEG (same measure)", 2.0, "ms",

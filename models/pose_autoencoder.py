@@ -34,13 +34,13 @@ class PAEConfig:
 def positional_encoding(v: torch.Tensor, num_freqs: int, include_input: bool = True) -> torch.Tensor:
     """NeRF encoding without pi: (..., n) -> (..., n*(include_input + 2*num_freqs)).
 
-    Order: [v, sin(1 v), cos(1 v), sin(2 v), cos(2 v), ...], each sin/cos on the whole vector.
+    Order: [v, sin(1 v), cos(1 v), sin(2 v), cos(2 v), ...], each sin/cos on the whole vector. One sin and one
+    cos over every frequency at once (a handful of graph ops instead of four per frequency).
     """
-    parts = [v] if include_input else []
-    for i in range(num_freqs):
-        freq = float(2**i)
-        parts += [torch.sin(freq * v), torch.cos(freq * v)]
-    return torch.cat(parts, dim=-1)
+    freqs_f1 = (2.0 ** torch.arange(num_freqs, dtype=v.dtype, device=v.device))[:, None]
+    fv = v[..., None, :] * freqs_f1  # (..., L, n)
+    waves = torch.stack([torch.sin(fv), torch.cos(fv)], dim=-2).flatten(-3)  # (..., L * 2 * n) in the order above
+    return torch.cat([v, waves], dim=-1) if include_input else waves
 
 
 def encoded_dim(n: int, num_freqs: int, include_input: bool) -> int:

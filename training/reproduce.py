@@ -235,13 +235,18 @@ def _stage_summary(run_dir: Path, name: str) -> dict[str, Any]:
     return summary
 
 
-def is_done(experiment: Experiment, runs_dir: Path, profile: Profile | None = None) -> bool:
-    """results.json exists and the checkpoints it reused are still those of its parent (with
-    `profile`, a warning if the results came from another recipe)."""
+def is_done(experiment: Experiment, runs_dir: Path, profile: Profile | None = None,
+            data_dir: Path | None = None) -> bool:
+    """results.json exists, came from the dataset `data_dir` (when given: the same labels hash) and the
+    checkpoints it reused are still those of its parent (with `profile`, a warning if the results came
+    from another recipe)."""
     path = runs_dir / experiment.name / RESULTS_NAME
     if not path.is_file():
         return False
     results = read_json(path)
+    if data_dir is not None and results["dataset"]["hash"] != dataset_info(data_dir)["hash"]:
+        log.info("%s: %s is of another dataset than %s: redoing it", experiment.name, path, data_dir)
+        return False
     if profile is not None and results["profile_config"] != json.loads(json.dumps(dataclasses.asdict(profile))):
         log.warning("%s: %s was produced with another %r recipe than the current one; pass --overwrite to redo it",
                     experiment.name, path, profile.name)
@@ -264,7 +269,7 @@ def run_experiment(experiment: Experiment, base: Profile, data_dir: Path, runs_d
     profile = profile_for(experiment, base)
     if overwrite and run_dir.exists():
         shutil.rmtree(run_dir)
-    elif is_done(experiment, runs_dir, profile):
+    elif is_done(experiment, runs_dir, profile, data_dir):
         log.info("%s: %s exists, skipping (pass --overwrite to redo)", experiment.name, results_path)
         return results_path
     results_path.unlink(missing_ok=True)

@@ -145,6 +145,23 @@ def test_targets_and_files(report):
         assert f"({name})" in markdown
 
 
+def test_report_only_rejudges_the_saved_figures(report, tmp_path, capsys):
+    out, results = report
+    copy = tmp_path / "report"
+    shutil.copytree(out, copy)
+    saved = json.loads((copy / "bench.json").read_text())
+    saved["targets"], saved["derived"] = [], {}  # what a change to the targets would leave stale
+    (copy / "bench.json").write_text(json.dumps(saved))
+    (copy / "bench.md").unlink()
+    assert cli_main(["bench", "--report-only", "--out", str(copy)]) == 0
+    rewritten = json.loads((copy / "bench.json").read_text())
+    assert rewritten["targets"] == results["targets"] and rewritten["derived"] == results["derived"]
+    assert rewritten["in_process"] == results["in_process"]  # nothing measured again
+    assert (copy / "bench.md").read_text() == (out / "bench.md").read_text()
+    assert cli_main(["bench", "--report-only", "--out", str(tmp_path / "nothing")]) == 1
+    assert "no benchmark results to report" in capsys.readouterr().err
+
+
 def test_float32_bundle_gets_an_int8_copy(pipeline_bundle, tmp_path):
     served = Loaded.of(pipeline_bundle, load_manifest(pipeline_bundle), threads=1)
     other, source = _other_precision(served, None, None, threads=1, work_dir=tmp_path)

@@ -93,6 +93,7 @@ def test_targets_met_missed_and_not_measured():
     assert targets["service_rss_growth"]["measured"] == pytest.approx(3.0) and targets["service_rss_growth"]["met"]
     assert targets["ort_vs_eager"]["measured"] is None and targets["ort_vs_eager"]["met"] is None
     assert targets["ort_vs_eager"]["explanation"] == "no --run RUN_DIR given"
+    assert targets["served_vs_eager"]["measured"] is None and targets["served_vs_eager"]["met"] is None
 
 
 def test_explanations_quote_the_measured_figures():
@@ -157,3 +158,22 @@ def test_eager_ratio_uses_the_interleaved_onnxruntime_runs():
     target = _by_id(results)["ort_vs_eager"]
     assert target["met"] is False and "30.50 ms" in target["explanation"]
     assert "1 thread(s) 1.52x, 2 thread(s) 12.50x" in target["explanation"]
+    # The served (int8) bundle is judged on its own line: 30.5 / 8.0 ms.
+    served = _by_id(results)["served_vs_eager"]
+    assert served["measured"] == pytest.approx(30.5 / 8.0) and served["met"] is True
+    assert "the served int8 bundle at the service's thread count 8.00 ms" in served["explanation"]
+
+
+def test_a_served_float32_bundle_is_judged_by_the_float32_figure():
+    n = 3
+    eager = {"status": "measured", "iterations": n, "threads": 1, "onnxruntime_threads": 1,
+             "thread_sweep": [_case("eager", n, {"total": 30.0}) | {"threads": 1},
+                              _case("onnxruntime", n, {"total": 20.0}) | {"threads": 1}],
+             "cases": [_case("eager", n, {"apr": 25.0, "total": 30.0})],
+             "ort_cases": [_case("encode_once", n, {"apr": 15.0, "total": 20.0})],
+             "naive": _case("eager_naive", n, {"total": 100.0}), "ort_naive": _case("naive", n, {"total": 50.0}),
+             "served": None, "parity_max_abs": {"encode_once": 2e-6, "naive": 2e-6}}
+    targets = _by_id(_results(eager))
+    assert targets["served_vs_eager"]["measured"] == pytest.approx(1.5) == targets["ort_vs_eager"]["measured"]
+    assert targets["served_vs_eager"]["met"] is False
+    assert "The served bundle is the float32 one" in targets["served_vs_eager"]["explanation"]

@@ -18,7 +18,7 @@ from larpose.cli import build_parser  # noqa: E402
 from larpose.cli import main as cli_main  # noqa: E402
 from larpose.report import figures, reproduction  # noqa: E402
 from training import experiments_cli, reproduce, runtime  # noqa: E402
-from training.checkpoint import load_checkpoint  # noqa: E402
+from training.checkpoint import dataset_info, load_checkpoint  # noqa: E402
 from training.profiles import CPU, SMOKE, replace_path  # noqa: E402
 
 CHECKPOINTS = ("apr.pt", "pae.pt", "rpr.pt")
@@ -166,7 +166,12 @@ def test_derived_run_links_its_parent_and_redoes_itself_when_the_parent_changes(
     for name in ("apr.pt", "pae.pt"):
         assert (runs / "rpr-layers2" / name).stat().st_ino == (runs / reproduce.BASE / name).stat().st_ino
     assert load_checkpoint(runs / "rpr-layers2" / "rpr.pt")["model_config"]["num_layers"] == 2
-    assert reproduce.is_done(layers, runs)
+    assert reproduce.is_done(layers, runs) and reproduce.is_done(layers, runs, data_dir=tiny_dataset)
+    other = tmp_path / "other-dataset"  # the same scenes with other test labels: another benchmark
+    shutil.copytree(tiny_dataset, other)
+    (other / "labels" / "test.csv").write_text((other / "labels" / "test.csv").read_text() + "\n")
+    assert dataset_info(other)["hash"] != dataset_info(tiny_dataset)["hash"]
+    assert not reproduce.is_done(layers, runs, data_dir=other)
 
     rpr_mtime = (runs / "rpr-layers2" / "rpr.pt").stat().st_mtime_ns
     reproduce.run_experiment(layers, SMOKE, tiny_dataset, runs, overwrite=True, iterations=1, command="test")
