@@ -31,8 +31,10 @@ CAVEATS = [
     "EfficientNet-Lite0 backbone where the paper trains EfficientNet-B0 models for 30 epochs on a GPU.",
     "- The reference's subsets are drawn with replacement; ours without (exactly k % distinct frames per scene).",
     "- Localization failures count as infinite errors (none are dropped); medians are per scene, then averaged.",
-    "- The benchmark has no validation split: the `cpu` recipe's RPR choices (perturbed pairs, their noise scale) "
-    "were compared on the test split, so the base run's refinement figures are slightly optimistic.",
+    "- The `cpu` recipe's choices were made on the default benchmark's validation split "
+    "(reports/recipe-variants.md); every table here is on the test split.",
+    "- Training times are this machine's wall clock: a run that shared the cores with other jobs took longer than "
+    "it would alone.",
     "- One seed per run unless a row says n > 1; where Table 2 has several, their spread (± sample std) shows how "
     "far one recipe moves between seeds: compare it with a difference before reading one into it.",
     "",
