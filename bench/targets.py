@@ -120,6 +120,17 @@ def _explain_e2e(results: Results) -> str:
     return " ".join(parts) + "."
 
 
+def _int8_shift(results: Results) -> str | None:
+    """How far int8 moves the pose from float32 on the samples, in words; None when not measured."""
+    int8 = results["int8"]
+    if int8["status"] != "measured":
+        return None
+    deviation = int8["deviation_from_fp32"]
+    position_m = sorted(x["position_m"] for x in deviation)[len(deviation) // 2]
+    orientation_deg = sorted(x["orientation_deg"] for x in deviation)[len(deviation) // 2]
+    return f"a median {position_m * 100:.1f} cm / {orientation_deg:.2f} deg over the {len(deviation)} samples"
+
+
 def _eager_ratio(results: Results) -> float | None:
     return results["derived"].get("eager_vs_ort_total")
 
@@ -144,13 +155,10 @@ def _explain_eager(results: Results) -> str:
             f"naive flow and {d['eager_naive_vs_ort_encode_once_total']:.2f}x the service pipeline")
     text += (f". Accuracy cost: float32 onnxruntime is eager torch's pipeline (largest pose difference "
              f"{eager['parity_max_abs']['encode_once']:.1e})")
-    int8 = results["int8"]
-    if int8["status"] == "measured":
-        deviation = int8["deviation_from_fp32"]
-        text += (f"; int8 moves the pose from the float32 one by a median "
-                 f"{sorted(x['position_m'] for x in deviation)[len(deviation) // 2] * 100:.1f} cm / "
-                 f"{sorted(x['orientation_deg'] for x in deviation)[len(deviation) // 2]:.2f} deg over the "
-                 f"{len(deviation)} samples (test-split figures of both: the bundle manifests' metrics)")
+    int8 = _int8_shift(results)
+    if int8 is not None:
+        text += f"; int8 moves the pose from the float32 one by {int8} (test-split figures of both: the bundle " \
+                "manifests' metrics)"
     torch_case = next(c for c in eager["cases"] if c["iterations"] == n)
     if "apr" in d["eager_vs_ort_stage"] and "refine_step" in d["eager_vs_ort_stage"]:
         share = torch_case["stages"]["apr"]["p50_ms"] / torch_case["stages"]["total"]["p50_ms"]
@@ -177,13 +185,10 @@ def _explain_served(results: Results) -> str:
     text = (f"p50 end to end with {n} iterations, timed interleaved with the float32 line's runs: eager float32 "
             f"torch {torch_total:.2f} ms, the served int8 bundle at the service's thread count "
             f"{eager['served']['stages']['total']['p50_ms']:.2f} ms")
-    int8 = results["int8"]
-    if int8["status"] == "measured":
-        deviation = int8["deviation_from_fp32"]
-        text += (f". Accuracy cost of int8 over float32: the pose moves by a median "
-                 f"{sorted(x['position_m'] for x in deviation)[len(deviation) // 2] * 100:.1f} cm / "
-                 f"{sorted(x['orientation_deg'] for x in deviation)[len(deviation) // 2]:.2f} deg over the "
-                 f"{len(deviation)} samples (each bundle's test-split figures: its manifest's metrics)")
+    int8 = _int8_shift(results)
+    if int8 is not None:
+        text += f". Accuracy cost of int8 over float32: the pose moves by {int8} (each bundle's test-split " \
+                "figures: its manifest's metrics)"
     return text + "."
 
 
