@@ -179,6 +179,26 @@ def _batches(sessions: GraphSessions, images: list[Image.Image], manifest: Bundl
     return [asdict(c) for c in cases]
 
 
+def _served_threads(served: Loaded, images: list[Image.Image], threads: int, config: BenchConfig
+                    ) -> dict[str, Any]:
+    """The served bundle at 1, 2 and the service's intra-op thread counts, interleaved: batch 1 with the
+    APR alone and with the bundle's default iterations, and the largest batch of ``config.batch_sizes``."""
+    counts = sorted({1, min(2, psutil.cpu_count(logical=False) or 1), threads})
+    loaded = {t: served if t == threads else Loaded.of(served.bundle_dir, served.manifest, t) for t in counts}
+    n, batch = served.manifest.default_iterations, max(config.batch_sizes)
+    x_n3hw = np.stack([preprocess_image(im, served.manifest.preprocess) for im in images])
+    x_b3hw = np.ascontiguousarray(x_n3hw[np.arange(batch) % len(x_n3hw)])
+    benches = []
+    for t in counts:
+        benches += [Bench("served", 0, lambda t=t: localizer_timings(loaded[t].localizer, images[0], 0)),
+                    Bench("served", n, lambda t=t: localizer_timings(loaded[t].localizer, images[0], n)),
+                    Bench("batched", n, lambda t=t: loaded[t].sessions.batched(x_b3hw, n)[1], batch=batch)]
+    cases = time_interleaved(benches, repeats=max(3, config.repeats // 2), warmup=config.warmup,
+                             desc="served bundle by threads", progress=config.progress)
+    return {"service_threads": threads, "batch": batch,
+            "cases": [asdict(c) | {"threads": t} for c, t in zip(cases, [t for t in counts for _ in range(3)])]}
+
+
 def jpeg_copy(image: Image.Image, quality: int = JPEG_QUALITY) -> bytes:
     """`image` encoded as a baseline JPEG (what a camera or a browser uploads), in memory."""
     buffer = io.BytesIO()
@@ -473,6 +493,7 @@ def main(config: BenchConfig, bundle_dir: str | Path, out_dir: str | Path, run_d
              threads)
     results["in_process"] = _in_process(served.localizer, served.sessions, image, iterations, config)
     results["batch"] = _batches(served.sessions, [im for _, im in samples], manifest, config)
+    results["threads"] = _served_threads(served, [im for _, im in samples], threads, config)
     with tempfile.TemporaryDirectory(prefix="larpose-bench-") as work:
         log.info("bench: HTTP load at concurrency %s", list(config.concurrencies))
         results["http"] = _http(bundle_dir, bundle_dir / image_file, served.localizer, image, threads,

@@ -152,6 +152,27 @@ def _batch(results: Results) -> list[str]:
             *_table(["batch", "runs", "batch p50 ms", "per image ms", "refine_step p50 ms", "images/s"], rows)]
 
 
+def _threads(results: Results) -> list[str]:
+    sweep = results.get("threads")
+    if sweep is None:  # a run from before the sweep existed
+        return []
+    by = {(c["threads"], c["pipeline"], c["iterations"]): c for c in sweep["cases"]}
+    counts = sorted({c["threads"] for c in sweep["cases"]})
+    n = max(c["iterations"] for c in sweep["cases"])
+    batch = sweep["batch"]
+    rows = [[f"{t}{' (service)' if t == sweep['service_threads'] else ''}", _f(_p(by[(t, "served", 0)], "total")),
+             _f(_p(by[(t, "served", n)], "total")), _f(_p(by[(t, "batched", n)], "total") / batch),
+             _f(by[(t, "batched", n)]["throughput_per_s"], 1)] for t in counts]
+    return ["## The served bundle by intra-op threads", "",
+            f"The benchmarked bundle with each thread count per session, all timed in the same shuffled rounds "
+            f"({sweep['cases'][0]['repeats']}): batch 1 end to end (preprocess through the last iteration) with "
+            f"the APR alone and with {n} iterations, and batches of {batch} preprocessed images (graphs only, "
+            f"APR + {n} iterations). The service's count is physical cores // workers - 1 (at least 1), or "
+            "LARPOSE_THREADS.", "",
+            *_table(["threads", "APR only p50 ms", f"APR + {n} p50 ms", f"batch {batch}: per image ms",
+                     "images/s"], rows)]
+
+
 def _http(results: Results) -> list[str]:
     h, d = results["http"], results["derived"]
     s = h["server"]
@@ -298,7 +319,7 @@ def render_markdown(results: Results, plots: list[str]) -> str:
         f"{'int8' if b['quantized'] else 'float32'}, default {b['default_iterations']} iterations). "
         "All figures are from this one run; latencies are wall-clock milliseconds.", "",
     ]
-    sections = [_targets(results), _machine(results), _in_process(results), _paper(results), _batch(results),
+    sections = [_targets(results), _machine(results), _in_process(results), _paper(results), _batch(results), _threads(results),
                 _http(results), _memory(results), _int8(results), _eager(results), _plots_section(plots)]
     return "\n".join(head + [line for section in sections for line in section])
 

@@ -75,6 +75,20 @@ def test_in_process_cases(report):
     assert [c["batch"] for c in results["batch"]] == [1, 2]
 
 
+def test_served_bundle_thread_sweep(report):
+    out, results = report
+    sweep = results["threads"]
+    counts = sorted({c["threads"] for c in sweep["cases"]})
+    assert 1 in counts and sweep["service_threads"] in counts and sweep["batch"] == max(TINY.batch_sizes)
+    assert len(sweep["cases"]) == 3 * len(counts)
+    for case in sweep["cases"]:
+        _case_ok(case)
+    assert {(c["pipeline"], c["iterations"], c["batch"]) for c in sweep["cases"]} == {
+        ("served", 0, 1), ("served", results["bundle"]["default_iterations"], 1),
+        ("batched", results["bundle"]["default_iterations"], sweep["batch"])}
+    assert "## The served bundle by intra-op threads" in (out / "bench.md").read_text()
+
+
 def test_http_section(report):
     _, results = report
     http = results["http"]
