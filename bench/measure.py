@@ -166,13 +166,18 @@ def _in_process(localizer: Localizer, sessions: GraphSessions, image: Image.Imag
     }
 
 
+def _image_batch(images: list[Image.Image], manifest: BundleManifest, batch: int) -> np.ndarray:
+    """`batch` preprocessed images (B, 3, H, W), the samples in turn."""
+    x_n3hw = np.stack([preprocess_image(im, manifest.preprocess) for im in images])
+    return np.ascontiguousarray(x_n3hw[np.arange(batch) % len(x_n3hw)])
+
+
 def _batches(sessions: GraphSessions, images: list[Image.Image], manifest: BundleManifest,
              config: BenchConfig) -> list[dict[str, Any]]:
-    x_n3hw = np.stack([preprocess_image(im, manifest.preprocess) for im in images])
     n = manifest.default_iterations
     benches = []
     for batch in config.batch_sizes:
-        x_b3hw = np.ascontiguousarray(x_n3hw[np.arange(batch) % len(x_n3hw)])
+        x_b3hw = _image_batch(images, manifest, batch)
         benches.append(Bench("batched", n, lambda x=x_b3hw: sessions.batched(x, n)[1], batch=batch))
     cases = time_interleaved(benches, repeats=max(3, config.repeats // 4), warmup=1, desc="batches",
                              progress=config.progress)
@@ -186,17 +191,15 @@ def _served_threads(served: Loaded, images: list[Image.Image], threads: int, con
     counts = sorted({1, min(2, psutil.cpu_count(logical=False) or 1), threads})
     loaded = {t: served if t == threads else Loaded.of(served.bundle_dir, served.manifest, t) for t in counts}
     n, batch = served.manifest.default_iterations, max(config.batch_sizes)
-    x_n3hw = np.stack([preprocess_image(im, served.manifest.preprocess) for im in images])
-    x_b3hw = np.ascontiguousarray(x_n3hw[np.arange(batch) % len(x_n3hw)])
-    benches = []
-    for t in counts:
-        benches += [Bench("served", 0, lambda t=t: localizer_timings(loaded[t].localizer, images[0], 0)),
-                    Bench("served", n, lambda t=t: localizer_timings(loaded[t].localizer, images[0], n)),
-                    Bench("batched", n, lambda t=t: loaded[t].sessions.batched(x_b3hw, n)[1], batch=batch)]
-    cases = time_interleaved(benches, repeats=max(3, config.repeats // 2), warmup=config.warmup,
-                             desc="served bundle by threads", progress=config.progress)
+    x_b3hw = _image_batch(images, served.manifest, batch)
+    benches = [(t, bench) for t in counts for bench in (
+        Bench("served", 0, lambda t=t: localizer_timings(loaded[t].localizer, images[0], 0)),
+        Bench("served", n, lambda t=t: localizer_timings(loaded[t].localizer, images[0], n)),
+        Bench("batched", n, lambda t=t: loaded[t].sessions.batched(x_b3hw, n)[1], batch=batch))]
+    cases = time_interleaved([bench for _, bench in benches], repeats=max(3, config.repeats // 2),
+                             warmup=config.warmup, desc="served bundle by threads", progress=config.progress)
     return {"service_threads": threads, "batch": batch,
-            "cases": [asdict(c) | {"threads": t} for c, t in zip(cases, [t for t in counts for _ in range(3)])]}
+            "cases": [asdict(c) | {"threads": t} for c, (t, _) in zip(cases, benches)]}
 
 
 def jpeg_copy(image: Image.Image, quality: int = JPEG_QUALITY) -> bytes:

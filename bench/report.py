@@ -319,8 +319,8 @@ def render_markdown(results: Results, plots: list[str]) -> str:
         f"{'int8' if b['quantized'] else 'float32'}, default {b['default_iterations']} iterations). "
         "All figures are from this one run; latencies are wall-clock milliseconds.", "",
     ]
-    sections = [_targets(results), _machine(results), _in_process(results), _paper(results), _batch(results), _threads(results),
-                _http(results), _memory(results), _int8(results), _eager(results), _plots_section(plots)]
+    sections = [_targets(results), _machine(results), _in_process(results), _paper(results), _batch(results),
+                _threads(results), _http(results), _memory(results), _int8(results), _eager(results), _plots_section(plots)]
     return "\n".join(head + [line for section in sections for line in section])
 
 
