@@ -35,6 +35,7 @@ _FLAGS = (
     ("--threads", "threads", int,
      "onnxruntime intra-op threads per session (default: physical cores // workers - 1, at least 1)"),
     ("--max-body-bytes", "max_body_bytes", int, "largest request body in bytes"),
+    ("--http", "http", str, "HTTP parser, httptools or h11"),
     ("--header-timeout", "header_timeout_s", float, "seconds for a request's line and headers"),
     ("--body-timeout", "body_timeout_s", float, "seconds for a request's whole body"),
     ("--keep-alive-timeout", "keep_alive_timeout_s", int, "seconds an idle keep-alive connection stays"),
@@ -54,7 +55,7 @@ _FLAGS = (
      "... and turned it by at most this many degrees"),
 )
 
-_UVICORN_ONLY = ("workers", "header_timeout_s", "max_connections")
+_UVICORN_ONLY = ("workers", "http", "header_timeout_s", "max_connections")
 """Settings fields only the uvicorn engine applies (Ray's proxy has no per-replica counterpart)."""
 _RAY_FLAGS = (
     # (flag, dest, type, default, help)
@@ -113,15 +114,15 @@ def _serve(args: argparse.Namespace) -> int:
     given = [flag for flag, dest, *_ in _RAY_FLAGS if getattr(args, dest) is not None]
     if given:
         raise UsageError(f"{', '.join(given)}: only with --engine ray")
-    for module in ("fastapi", "uvicorn", "onnxruntime", "pydantic_settings", "multipart", "prometheus_client",
-                   "psutil", "fastapi_offline"):
+    for module in ("fastapi", "uvicorn", "httptools", "onnxruntime", "pydantic_settings", "multipart",
+                   "prometheus_client", "psutil", "fastapi_offline"):
         if importlib.util.find_spec(module) is None:
             raise MissingExtraError("serve", module)
     import uvicorn
     from uvicorn.config import LOGGING_CONFIG
 
     from larpose.bundle import load_manifest
-    from service.protocol import HeaderTimeoutH11Protocol
+    from service.protocol import PROTOCOLS
     from service.settings import Settings
     from service.telemetry import MULTIPROC_ENV
 
@@ -151,7 +152,7 @@ def _serve(args: argparse.Namespace) -> int:
             workers=settings.workers,
             log_level=args.log_level,
             log_config=log_config,
-            http=functools.partial(HeaderTimeoutH11Protocol, header_timeout_s=settings.header_timeout_s),
+            http=functools.partial(PROTOCOLS[settings.http], header_timeout_s=settings.header_timeout_s),
             timeout_keep_alive=settings.keep_alive_timeout_s,
             limit_concurrency=settings.max_connections,
             timeout_graceful_shutdown=settings.shutdown_timeout_s,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ipaddress
 import os
 from pathlib import Path
+from typing import Literal
 
 import psutil
 from PIL import Image
@@ -33,6 +34,9 @@ class Settings(BaseSettings):
         description="onnxruntime intra-op threads per session; default physical cores // workers - 1, at least 1",
     )
     max_body_bytes: int = Field(default=10 * 1024 * 1024, ge=1, description="largest request body, bytes")
+    http: Literal["httptools", "h11"] = Field(
+        default="httptools", description="HTTP/1.1 parser: httptools (C, llhttp) or h11 (pure Python)"
+    )
     header_timeout_s: float = Field(
         default=10.0, gt=0, description="seconds for a request's line and headers, from connecting or the last answer"
     )

@@ -68,12 +68,30 @@ def _raw_exchange(port: int, data: bytes) -> tuple[bytes, bytes]:
     return head.split(b"\r\n")[0], body
 
 
-def test_real_server(tiny_bundle, sample_png):
+def _slow_headers_after_an_answer(port: int) -> tuple[bytes, bytes]:
+    """One whole request on a keep-alive connection, then headers that never end: (status line, body) of
+    the second answer."""
+    with socket.create_connection(("127.0.0.1", port), timeout=30) as sock:
+        sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        answer = b""
+        while b'"ok"}' not in answer:
+            answer += sock.recv(65536)
+        assert answer.startswith(b"HTTP/1.1 200"), answer
+        sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+        answer = b""
+        while chunk := sock.recv(65536):
+            answer += chunk
+    head, _, body = answer.partition(b"\r\n\r\n")
+    return head.split(b"\r\n")[0], body
+
+
+@pytest.mark.parametrize("http", ["httptools", "h11"])
+def test_real_server(tiny_bundle, sample_png, http):
     port = free_port()
     base = f"http://127.0.0.1:{port}"
     server = subprocess.Popen(
         [sys.executable, "-m", "larpose.cli", "serve", "--bundle", str(tiny_bundle), "--port", str(port),
-         "--threads", "1", "--warmup-runs", "1", "--max-body-bytes", "100000", "--header-timeout", "1",
+         "--http", http, "--threads", "1", "--warmup-runs", "1", "--max-body-bytes", "100000", "--header-timeout", "1",
          "--body-timeout", "1", "--shutdown-timeout", "5"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_clean_env(),
     )
@@ -111,6 +129,9 @@ def test_real_server(tiny_bundle, sample_png):
         assert (line[:12], json.loads(body)["code"]) == (b"HTTP/1.1 408", "request_timeout")
         line, body = _raw_exchange(port, b"POST /v1/localize HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: x\r\n\r\n")
         assert (line, json.loads(body)["code"]) == (b"HTTP/1.1 400 Bad Request", "bad_request")
+        # The deadline is armed again after each answer on a kept-alive connection.
+        line, body = _slow_headers_after_an_answer(port)
+        assert (line, json.loads(body)["code"]) == (b"HTTP/1.1 408 Request Timeout", "request_timeout")
 
         metrics = httpx.get(f"{base}/metrics", timeout=10).text
         assert 'larpose_http_requests_total{method="POST",route="/v1/localize",status="200"} 1.0' in metrics
