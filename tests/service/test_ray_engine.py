@@ -150,6 +150,7 @@ def test_replica_plan_fixed_and_autoscaling():
 @pytest.mark.parametrize("argv, message", [
     (["serve", "--engine", "ray", "--workers", "2"], "--workers: only with --engine uvicorn"),
     (["serve", "--engine", "ray", "--max-connections", "9"], "--max-connections: only with --engine uvicorn"),
+    (["serve", "--engine", "ray", "--http", "h11"], "--http: only with --engine uvicorn"),
     (["serve", "--replicas", "2"], "--replicas: only with --engine ray"),
     (["serve", "--engine", "ray", "--replicas", "3", "--max-replicas", "2"], "max replicas (2)"),
 ])
