@@ -68,15 +68,15 @@ def _raw_exchange(port: int, data: bytes) -> tuple[bytes, bytes]:
     return head.split(b"\r\n")[0], body
 
 
-def _slow_headers_after_an_answer(port: int) -> tuple[bytes, bytes]:
-    """One whole request on a keep-alive connection, then headers that never end: (status line, body) of
-    the second answer."""
+def _slow_headers_after_answers(port: int) -> tuple[bytes, bytes]:
+    """Two whole requests pipelined on a keep-alive connection, then headers that never end: (status
+    line, body) of the third answer."""
     with socket.create_connection(("127.0.0.1", port), timeout=30) as sock:
-        sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n" * 2)
         answer = b""
-        while b'"ok"}' not in answer:
+        while answer.count(b'"ok"}') < 2:
             answer += sock.recv(65536)
-        assert answer.startswith(b"HTTP/1.1 200"), answer
+        assert answer.startswith(b"HTTP/1.1 200") and answer.count(b"HTTP/1.1 200 OK") == 2, answer
         sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n")
         answer = b""
         while chunk := sock.recv(65536):
@@ -129,8 +129,8 @@ def test_real_server(tiny_bundle, sample_png, http):
         assert (line[:12], json.loads(body)["code"]) == (b"HTTP/1.1 408", "request_timeout")
         line, body = _raw_exchange(port, b"POST /v1/localize HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: x\r\n\r\n")
         assert (line, json.loads(body)["code"]) == (b"HTTP/1.1 400 Bad Request", "bad_request")
-        # The deadline is armed again after each answer on a kept-alive connection.
-        line, body = _slow_headers_after_an_answer(port)
+        # The deadline is armed again once a kept-alive connection has answered all it was sent.
+        line, body = _slow_headers_after_answers(port)
         assert (line, json.loads(body)["code"]) == (b"HTTP/1.1 408 Request Timeout", "request_timeout")
 
         metrics = httpx.get(f"{base}/metrics", timeout=10).text
