@@ -183,9 +183,15 @@ def test_quantized_bundle_loads_and_runs(pipeline_bundle, tmp_path):
         fp32.model_dump(exclude={"bundle_id", "created_utc", "graphs", "quantized"})
     for name, spec in int8.graphs.items():
         assert (spec.inputs, spec.outputs) == (fp32.graphs[name].inputs, fp32.graphs[name].outputs)
-        ops = {node.op_type for node in onnx.load(str(out / spec.file)).graph.node}
-        assert {"DynamicQuantizeLinear", "MatMulInteger"} <= ops
+        graph = onnx.load(str(out / spec.file)).graph
+        assert {"DynamicQuantizeLinear", "MatMulInteger"} <= {node.op_type for node in graph.node}
         assert (out / spec.file).stat().st_size < 0.6 * (pipeline_bundle / spec.file).stat().st_size
+        # 7-bit weights: on CPUs without VNNI (AVX2 only) onnxruntime's u8 x s8 products saturate with 8.
+        initializers = {init.name: init for init in graph.initializer}
+        weights = [onnx.numpy_helper.to_array(initializers[node.input[1]])
+                   for node in graph.node if node.op_type == "MatMulInteger" and node.input[1] in initializers]
+        assert weights and all(w.dtype == np.int8 and int(np.abs(w.astype(np.int16)).max()) <= 64 for w in weights)
+        assert max(int(np.abs(w).max()) for w in weights) >= 60  # the 7-bit range is used, not a smaller one
     # refine_unrolled is chained from the int8 refine_step: its weights are stored once, not per step.
     weights = {name: {init.name for init in onnx.load(str(out / int8.graphs[name].file)).graph.initializer}
                for name in ("refine_step", "refine_unrolled")}
