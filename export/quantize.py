@@ -3,14 +3,10 @@
 Torch-free: ``quantize_bundle`` turns any float32 bundle into its quantized copy.
 
 Only MatMul weights are quantized (uint8, per output channel; activations are quantized on the
-fly per run, uint8). Unsigned weights, because on x86 CPUs without VNNI (AVX2 only, e.g. this
-project's AMD EPYC machines) onnxruntime multiplies u8 activations by s8 weights with an
-instruction whose 16-bit pair sums saturate: there the int8 (s8) default bundle refined the test
-split's orientation to 9.86 deg against 9.26 deg on a VNNI machine, and a small test model's APR
-estimate moved 0.38 m from float32. Measured on the 48-walk model, 700 test frames, this AMD CPU:
-the one-step pose moved a median 7.5 cm / 1.36 deg from float32 with s8 weights, 5.8 cm / 0.41 deg
-with 7-bit s8 weights (``reduce_range``) and 2.0 cm / 0.33 deg with u8 weights, at the same speed.
-That covers the transformer layers, the pose heads, the PAE and the RPR. The convolutions
+fly per run, uint8). That covers the transformer layers, the pose heads, the PAE and the RPR.
+Unsigned weights, because on x86 CPUs without VNNI (AVX2 only) onnxruntime multiplies u8
+activations by s8 weights with an instruction whose 16-bit pair sums saturate; the README
+(Export) has the measurements against s8 and 7-bit s8 (``reduce_range``) weights. The convolutions
 of the EfficientNet backbone stay float32: dynamic quantization turns them into ConvInteger, which
 ran about twice as slow as the float convolutions on the CPU execution provider (measured while
 writing this module), and dynamic quantization leaves Gemm nodes alone. ``MatMulConstBOnly``

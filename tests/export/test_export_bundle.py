@@ -188,9 +188,9 @@ def test_quantized_bundle_loads_and_runs(pipeline_bundle, tmp_path):
         assert (out / spec.file).stat().st_size < 0.6 * (pipeline_bundle / spec.file).stat().st_size
         # uint8 weights: on CPUs without VNNI (AVX2 only) onnxruntime's u8 x s8 products saturate.
         initializers = {init.name: init for init in graph.initializer}
-        weights = [onnx.numpy_helper.to_array(initializers[node.input[1]])
-                   for node in graph.node if node.op_type == "MatMulInteger" and node.input[1] in initializers]
-        assert weights and all(w.dtype == np.uint8 for w in weights)
+        matmul_weights = [onnx.numpy_helper.to_array(initializers[node.input[1]])
+                          for node in graph.node if node.op_type == "MatMulInteger" and node.input[1] in initializers]
+        assert matmul_weights and all(w.dtype == np.uint8 for w in matmul_weights)
     # refine_unrolled is chained from the int8 refine_step: its weights are stored once, not per step.
     weights = {name: {init.name for init in onnx.load(str(out / int8.graphs[name].file)).graph.initializer}
                for name in ("refine_step", "refine_unrolled")}
