@@ -15,6 +15,10 @@ keeps attention's activation-by-activation products in float32.
 A bundle's refine_unrolled graph is not quantized itself (the quantizer gives each of its N copies of
 a weight its own int8 copy, and left most of them float32 when tried): it is chained anew from the
 quantized refine_step (export.unroll), so it runs exactly the int8 steps.
+
+``unsigned_weights_bundle`` rewrites a bundle quantized with int8 weights (before the uint8 rule) to
+uint8 weights exactly: q + 128 with zero point + 128 is the same number, so the model is unchanged
+and CPUs without VNNI stop saturating.
 """
 
 from __future__ import annotations
@@ -44,8 +48,8 @@ log = logging.getLogger(__name__)
 
 QuantizeMode = Literal["int8"]
 QUANTIZE_MODES: tuple[str, ...] = ("int8",)
-
-
+# Integer products whose weight (input 1) and weight zero point (input 3) are initializers.
+_INTEGER_OPS = ("MatMulInteger", "ConvInteger")
 
 def quantize_graph(src: str | Path, dst: str | Path, mode: QuantizeMode = "int8") -> Path:
     """Write the quantized version of the ONNX graph `src` (weights inside the file) to `dst`."""
@@ -109,5 +113,63 @@ def quantize_bundle(src_dir: str | Path, out_dir: str | Path, mode: QuantizeMode
             "graphs": specs,
             "quantized": True,
         })
+
+    return write_bundle(out_dir, build, overwrite=overwrite)
+
+
+def unsigned_weights_graph(src: str | Path, dst: str | Path) -> int:
+    """Write `src` with its int8 integer-product weights as uint8 (q + 128, zero point + 128: the same
+    values) to `dst`; returns how many weight tensors changed."""
+    import numpy as np
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(Path(src))
+    initializers = {init.name: init for init in model.graph.initializer}
+    converted = 0
+    for node in model.graph.node:
+        if node.op_type not in _INTEGER_OPS or initializers.get(node.input[1]) is None:
+            continue
+        weight = initializers[node.input[1]]
+        if weight.data_type != onnx.TensorProto.INT8:
+            continue
+        zero_point = initializers.get(node.input[3]) if len(node.input) > 3 and node.input[3] else None
+        if zero_point is None:
+            raise BundleError(Path(src), f"{node.name}: int8 weights without a zero-point initializer")
+        for tensor in (weight, zero_point):
+            if tensor.data_type == onnx.TensorProto.INT8:  # a tensor shared by two nodes converts once
+                values = numpy_helper.to_array(tensor).astype(np.int16) + 128
+                tensor.CopyFrom(numpy_helper.from_array(values.astype(np.uint8), tensor.name))
+        converted += 1
+    onnx.save(model, Path(dst))
+    return converted
+
+
+def unsigned_weights_bundle(src_dir: str | Path, out_dir: str | Path, overwrite: bool = False) -> Path:
+    """Write the copy of the quantized bundle `src_dir` with uint8 weights (``unsigned_weights_graph``)
+    to `out_dir`, atomically; refine_unrolled is chained anew. Every other file and manifest field
+    stays, but the bundle id and the graphs' checksums: the model is the same."""
+    src_dir, out_dir = Path(src_dir), Path(out_dir)
+    manifest = load_manifest(src_dir, verify=True)
+    if not manifest.quantized:
+        raise BundleError(src_dir / MANIFEST_NAME, "is not quantized")
+    if out_dir.exists() and not overwrite:
+        raise BundleError(out_dir, "already exists; pass --overwrite to replace it")
+
+    def build(tmp: Path) -> BundleManifest:
+        specs = {}
+        for name, spec in manifest.graphs.items():
+            if name == REFINE_UNROLLED:
+                continue
+            count = unsigned_weights_graph(src_dir / spec.file, tmp / spec.file)
+            log.info("%s: %d int8 weight tensors now uint8", name, count)
+            specs[name] = graph_spec(tmp, spec.file, *graph_signature(tmp / spec.file))
+        if manifest.unrolled_iterations is not None:
+            specs[REFINE_UNROLLED] = write_unrolled(tmp, specs["refine_step"], manifest.unrolled_iterations)
+        for file in [s.file for s in manifest.samples] + ([manifest.scene_map.file] if manifest.scene_map else []):
+            (tmp / file).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src_dir / file, tmp / file)
+        return manifest.model_copy(update={"bundle_id": bundle_id_for(specs), "created_utc": utc_now(),
+                                           "graphs": specs})
 
     return write_bundle(out_dir, build, overwrite=overwrite)

@@ -13,7 +13,8 @@ torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 
 from export.export_bundle import OPSET, main  # noqa: E402
-from export.quantize import quantize_bundle  # noqa: E402
+from export import quantize  # noqa: E402
+from export.quantize import quantize_bundle, unsigned_weights_bundle  # noqa: E402
 from larpose.bundle import BundleManifest, bundle_id_for, load_manifest  # noqa: E402
 from larpose.provenance import dataset_labels_hash, file_sha256  # noqa: E402
 from larpose.data.index import load_split  # noqa: E402
@@ -214,3 +215,50 @@ def test_refuses_to_quantize_twice(pipeline_bundle, tmp_path):
     once = quantize_bundle(pipeline_bundle, tmp_path / "int8")
     with pytest.raises(BundleError, match="already quantized"):
         quantize_bundle(once, tmp_path / "int8-again")
+
+
+def _integer_weights(graph_file: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{node name: (weight, weight zero point)} of the graph's MatMulInteger nodes."""
+    graph = onnx.load(str(graph_file)).graph
+    values = {init.name: onnx.numpy_helper.to_array(init) for init in graph.initializer}
+    return {node.name: (values[node.input[1]], values[node.input[3]])
+            for node in graph.node if node.op_type == "MatMulInteger" and node.input[1] in values}
+
+
+def test_unsigned_weights_keeps_the_model_of_an_int8_weight_bundle(pipeline_bundle, tmp_path, monkeypatch):
+    """A bundle quantized with int8 weights, as before the uint8 rule, gets uint8 weights of the same
+    values, and localizes as the float32 bundle does on any x86 CPU."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    def signed_weights(src, dst, mode="int8"):
+        quantize_dynamic(Path(src), Path(dst), op_types_to_quantize=["MatMul"], per_channel=True,
+                         weight_type=QuantType.QInt8, extra_options={"MatMulConstBOnly": True})
+        return Path(dst)
+
+    monkeypatch.setattr(quantize, "quantize_graph", signed_weights)
+    s8 = quantize_bundle(pipeline_bundle, tmp_path / "s8")
+    monkeypatch.undo()
+    u8 = unsigned_weights_bundle(s8, tmp_path / "u8")
+    before, after = load_manifest(s8), load_manifest(u8, verify=True)
+    assert after.bundle_id != before.bundle_id and after.quantized
+    assert after.model_dump(exclude={"bundle_id", "created_utc", "graphs"}) == \
+        before.model_dump(exclude={"bundle_id", "created_utc", "graphs"})
+    for name in ("apr", "refine_step"):
+        signed, unsigned = (_integer_weights(b / m.graphs[name].file) for b, m in ((s8, before), (u8, after)))
+        assert signed and signed.keys() == unsigned.keys()
+        for node, (weight, zero_point) in signed.items():
+            assert weight.dtype == zero_point.dtype == np.int8
+            assert unsigned[node][0].dtype == unsigned[node][1].dtype == np.uint8
+            np.testing.assert_array_equal(unsigned[node][0].astype(np.int16), weight.astype(np.int16) + 128)
+            np.testing.assert_array_equal(unsigned[node][1].astype(np.int16), zero_point.astype(np.int16) + 128)
+    assert _integer_weights(u8 / after.graphs["refine_unrolled"].file)  # chained anew from the uint8 step
+
+    float32, converted = (Localizer.from_bundle(b, threads=1) for b in (pipeline_bundle, u8))
+    for sample in after.samples:
+        image = load_rgb(u8 / sample.file)
+        want, got = float32.localize(image, iterations=3), converted.localize(image, iterations=3)
+        pos_m, rot_deg = pose_errors(np.array([got.apr_pose.position_m]), np.array([got.apr_pose.quaternion_wxyz]),
+                                     np.array([want.apr_pose.position_m]), np.array([want.apr_pose.quaternion_wxyz]))
+        assert pos_m[0] < 0.1 and rot_deg[0] < 2.0
+    with pytest.raises(BundleError, match="is not quantized"):
+        unsigned_weights_bundle(pipeline_bundle, tmp_path / "from-float32")
