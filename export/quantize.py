@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
@@ -50,6 +51,7 @@ QuantizeMode = Literal["int8"]
 QUANTIZE_MODES: tuple[str, ...] = ("int8",)
 # Integer products whose weight (input 1) and weight zero point (input 3) are initializers.
 _INTEGER_OPS = ("MatMulInteger", "ConvInteger")
+
 
 def quantize_graph(src: str | Path, dst: str | Path, mode: QuantizeMode = "int8") -> Path:
     """Write the quantized version of the ONNX graph `src` (weights inside the file) to `dst`."""
@@ -84,35 +86,45 @@ def quantize_bundle(src_dir: str | Path, out_dir: str | Path, mode: QuantizeMode
     """
     if mode not in QUANTIZE_MODES:
         raise ValueError(f"unknown quantization {mode!r}; choose one of {QUANTIZE_MODES}")
-    src_dir, out_dir = Path(src_dir), Path(out_dir)
     manifest = load_manifest(src_dir, verify=True)
     if manifest.quantized:
-        raise BundleError(src_dir / MANIFEST_NAME, "is already quantized")
+        raise BundleError(Path(src_dir) / MANIFEST_NAME, "is already quantized")
+
+    def rewrite(name: str, src: Path, dst: Path) -> None:
+        quantize_graph(src, dst, mode)
+        log.info("%s: quantized (%s), %.1f MB -> %.1f MB", name, mode, src.stat().st_size / 1e6,
+                 dst.stat().st_size / 1e6)
+
+    return _rewrite_graphs(src_dir, out_dir, manifest, rewrite, f"quantize {mode}", overwrite, quantized=True)
+
+
+def _rewrite_graphs(src_dir: str | Path, out_dir: str | Path, manifest: BundleManifest,
+                    rewrite: Callable[[str, Path, Path], None], desc: str, overwrite: bool,
+                    **update: object) -> Path:
+    """Write the copy of the bundle `src_dir` (its `manifest`) to `out_dir`, atomically, with each graph
+    but refine_unrolled written by `rewrite(name, src, dst)` (same inputs and outputs, checked) and
+    refine_unrolled chained anew from the new refine_step; samples and scene map copied; new checksums,
+    id and time, and the manifest fields in `update`."""
+    src_dir, out_dir = Path(src_dir), Path(out_dir)
     if out_dir.exists() and not overwrite:
         raise BundleError(out_dir, "already exists; pass --overwrite to replace it")
 
     def build(tmp: Path) -> BundleManifest:
         specs = {}
-        quantized = {name: spec for name, spec in manifest.graphs.items() if name != REFINE_UNROLLED}
-        for name, spec in tqdm(quantized.items(), desc=f"quantize {mode}", unit="graph"):
-            path = quantize_graph(src_dir / spec.file, tmp / spec.file, mode)
-            inputs, outputs = graph_signature(path)
+        graphs = {name: spec for name, spec in manifest.graphs.items() if name != REFINE_UNROLLED}
+        for name, spec in tqdm(graphs.items(), desc=desc, unit="graph"):
+            rewrite(name, src_dir / spec.file, tmp / spec.file)
+            inputs, outputs = graph_signature(tmp / spec.file)
             if inputs != spec.inputs or outputs != spec.outputs:
-                raise BundleError(path, "quantization changed the graph's inputs or outputs")
-            log.info("%s: quantized (%s), %.1f MB -> %.1f MB", name, mode,
-                     (src_dir / spec.file).stat().st_size / 1e6, path.stat().st_size / 1e6)
+                raise BundleError(tmp / spec.file, f"{desc} changed the graph's inputs or outputs")
             specs[name] = graph_spec(tmp, spec.file, inputs, outputs)
         if manifest.unrolled_iterations is not None:
             specs[REFINE_UNROLLED] = write_unrolled(tmp, specs["refine_step"], manifest.unrolled_iterations)
         for file in [s.file for s in manifest.samples] + ([manifest.scene_map.file] if manifest.scene_map else []):
             (tmp / file).parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(src_dir / file, tmp / file)
-        return manifest.model_copy(update={
-            "bundle_id": bundle_id_for(specs),
-            "created_utc": utc_now(),
-            "graphs": specs,
-            "quantized": True,
-        })
+        return manifest.model_copy(update={"bundle_id": bundle_id_for(specs), "created_utc": utc_now(),
+                                           "graphs": specs, **update})
 
     return write_bundle(out_dir, build, overwrite=overwrite)
 
@@ -128,10 +140,8 @@ def unsigned_weights_graph(src: str | Path, dst: str | Path) -> int:
     initializers = {init.name: init for init in model.graph.initializer}
     converted = 0
     for node in model.graph.node:
-        if node.op_type not in _INTEGER_OPS or initializers.get(node.input[1]) is None:
-            continue
-        weight = initializers[node.input[1]]
-        if weight.data_type != onnx.TensorProto.INT8:
+        weight = initializers.get(node.input[1]) if node.op_type in _INTEGER_OPS else None
+        if weight is None or weight.data_type != onnx.TensorProto.INT8:
             continue
         zero_point = initializers.get(node.input[3]) if len(node.input) > 3 and node.input[3] else None
         if zero_point is None:
@@ -149,27 +159,11 @@ def unsigned_weights_bundle(src_dir: str | Path, out_dir: str | Path, overwrite:
     """Write the copy of the quantized bundle `src_dir` with uint8 weights (``unsigned_weights_graph``)
     to `out_dir`, atomically; refine_unrolled is chained anew. Every other file and manifest field
     stays, but the bundle id and the graphs' checksums: the model is the same."""
-    src_dir, out_dir = Path(src_dir), Path(out_dir)
     manifest = load_manifest(src_dir, verify=True)
     if not manifest.quantized:
-        raise BundleError(src_dir / MANIFEST_NAME, "is not quantized")
-    if out_dir.exists() and not overwrite:
-        raise BundleError(out_dir, "already exists; pass --overwrite to replace it")
+        raise BundleError(Path(src_dir) / MANIFEST_NAME, "is not quantized")
 
-    def build(tmp: Path) -> BundleManifest:
-        specs = {}
-        for name, spec in manifest.graphs.items():
-            if name == REFINE_UNROLLED:
-                continue
-            count = unsigned_weights_graph(src_dir / spec.file, tmp / spec.file)
-            log.info("%s: %d int8 weight tensors now uint8", name, count)
-            specs[name] = graph_spec(tmp, spec.file, *graph_signature(tmp / spec.file))
-        if manifest.unrolled_iterations is not None:
-            specs[REFINE_UNROLLED] = write_unrolled(tmp, specs["refine_step"], manifest.unrolled_iterations)
-        for file in [s.file for s in manifest.samples] + ([manifest.scene_map.file] if manifest.scene_map else []):
-            (tmp / file).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src_dir / file, tmp / file)
-        return manifest.model_copy(update={"bundle_id": bundle_id_for(specs), "created_utc": utc_now(),
-                                           "graphs": specs})
+    def rewrite(name: str, src: Path, dst: Path) -> None:
+        log.info("%s: %d int8 weight tensors now uint8", name, unsigned_weights_graph(src, dst))
 
-    return write_bundle(out_dir, build, overwrite=overwrite)
+    return _rewrite_graphs(src_dir, out_dir, manifest, rewrite, "uint8 weights", overwrite)
