@@ -30,19 +30,22 @@ MEMORY_KEY = "memory"
 
 @torch.no_grad()
 def compute_apr_latents(apr: MSTransformer, images: FrameImages, split: Split, batch_size: int,
-                        desc: str = "apr latents", with_memory: bool = False) -> dict[str, np.ndarray]:
-    """The frozen APR over every frame of `split` (test transform):
+                        desc: str = "apr latents", with_memory: bool = False,
+                        rows: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The frozen APR over the frames `rows` of `split` (default: all; test transform):
     pose_pred (N, 7) raw pose of the argmax scene, scene_pred (N,) int64, z_*_pred (N, d) that
     scene's latents, z_*_gt (N, d) the ground-truth scene's latents (float32); with_memory: also
     memory (N, M, d) float16, the image tokens."""
     apr.eval()
+    rows = np.arange(len(split)) if rows is None else np.asarray(rows)
     chunks: dict[str, list[np.ndarray]] = {k: [] for k in LATENT_KEYS + ((MEMORY_KEY,) if with_memory else ())}
     gt = torch.from_numpy(split.scene_ids)
-    for rows in tqdm(inference_batches(len(split), batch_size), desc=desc, unit="batch", leave=False,
-                     disable=not distributed.is_primary()):
-        latents = apr.encode(images.test_batch(rows))
+    for at in tqdm(inference_batches(len(rows), batch_size), desc=desc, unit="batch", leave=False,
+                   disable=not distributed.is_primary()):
+        batch_rows = rows[at]
+        latents = apr.encode(images.test_batch(batch_rows))
         pred = latents.scene_logp.argmax(dim=1)
-        for suffix, scene in (("pred", pred), ("gt", gt[rows])):
+        for suffix, scene in (("pred", pred), ("gt", gt[batch_rows])):
             index = scene[:, None, None].expand(-1, 1, latents.latent_x_all.shape[-1])
             z_x = torch.gather(latents.latent_x_all, 1, index)[:, 0]
             z_q = torch.gather(latents.latent_q_all, 1, index)[:, 0]
@@ -54,6 +57,18 @@ def compute_apr_latents(apr: MSTransformer, images: FrameImages, split: Split, b
         if with_memory:
             chunks[MEMORY_KEY].append(latents.memory.to(torch.float16).numpy())
     return {k: np.concatenate(v) for k, v in chunks.items()}
+
+
+def shared_apr_latents(run_dir: Path, split_name: str, apr: MSTransformer, images: FrameImages, split: Split,
+                       batch_size: int, with_memory: bool = False) -> dict[str, np.ndarray]:
+    """compute_apr_latents over all of `split`; in a process group each rank computes a block of the
+    frames and every rank gets them all (distributed.map_rows, through RUN_DIR/cache)."""
+    def block(rows: np.ndarray) -> dict[str, torch.Tensor]:
+        latents = compute_apr_latents(apr, images, split, batch_size, f"apr latents ({split_name})", with_memory, rows)
+        return {k: torch.from_numpy(v) for k, v in latents.items()}
+
+    scratch = run_dir / "cache" / f"apr_latents_{split_name}.blocks"
+    return {k: v.numpy() for k, v in distributed.map_rows(len(split), block, scratch).items()}
 
 
 def cache_key(apr_path: Path, split: Split, image: ImageConfig) -> str:
@@ -83,16 +98,16 @@ def apr_latents(run_dir: Path, split_name: str, apr: MSTransformer, data_dir: Pa
                 profile: Profile, with_memory: bool = False) -> dict[str, np.ndarray]:
     """compute_apr_latents, cached in RUN_DIR/cache/apr_latents_<split>.pt (keyed by the APR
     checkpoint's sha256, the frames and the input size; recomputed when any differs, or without
-    the memory `with_memory` asks for; in a process group by rank 0, the others reading what it wrote)."""
-    with distributed.rank_zero_first():
-        cached = cached_apr_latents(run_dir, split_name, split, profile.image, with_memory)
-        if cached is not None:
-            return cached
-        images = FrameImages(data_dir, split.labels, profile.image)
-        latents = compute_apr_latents(apr, images, split, profile.eval_batch_size,
-                                      desc=f"apr latents ({split_name})", with_memory=with_memory)
-        write_apr_latents(run_dir, split_name, split, profile, latents)
-        return latents
+    the memory `with_memory` asks for; in a process group the ranks share the work, shared_apr_latents,
+    and rank 0 writes the cache)."""
+    cached = cached_apr_latents(run_dir, split_name, split, profile.image, with_memory)
+    if cached is not None:
+        return cached
+    distributed.barrier()  # every rank has read the stale cache before rank 0 replaces it
+    images = FrameImages(data_dir, split.labels, profile.image)
+    latents = shared_apr_latents(run_dir, split_name, apr, images, split, profile.eval_batch_size, with_memory)
+    write_apr_latents(run_dir, split_name, split, profile, latents)
+    return latents
 
 
 def cache_path(run_dir: Path, split_name: str) -> Path:

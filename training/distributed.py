@@ -13,9 +13,10 @@
 - Gradients: averaged over the ranks after every backward pass (one all-reduce of all of them); with
   equal shares that is the gradient of the whole batch's mean loss.
 - Writes and logs: rank 0 alone writes checkpoints, caches and metrics, logs at INFO and draws
-  progress bars; other ranks log warnings only. A cache is built by rank 0 while the others wait
-  (``rank_zero_first``), then read by all. After every epoch the ranks compare a sha256 of their
-  weights; a difference stops the run. Every rank evaluates the (identical) trained model too.
+  progress bars; other ranks log warnings only. A cache of a model's outputs over frames is computed
+  in contiguous blocks of frames, one a rank, which all ranks then read (``map_rows``); other caches
+  are built by rank 0 while the others wait (``rank_zero_first``). After every epoch the ranks
+  compare a sha256 of their weights; a difference stops the run.
 
 Resuming needs the same process count: a run's checkpoints record it (``distributed`` key), and
 a resumed run computes what an uninterrupted one with that count would (each rank seeds its own
@@ -27,11 +28,14 @@ from __future__ import annotations
 import contextlib
 import datetime
 import hashlib
+import io
 import logging
 import os
+import shutil
 import sys
 import uuid
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
@@ -39,6 +43,7 @@ import torch
 import torch.distributed as dist
 
 from larpose.errors import CheckpointError, DistributedError, LarposeError
+from larpose.fsio import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -236,3 +241,29 @@ def rank_zero_first() -> Iterator[None]:
     yield
     if is_primary():  # not reached when the block raised: the launcher then stops the other ranks
         barrier()
+
+
+def map_rows(n: int, compute: Callable[[np.ndarray], dict[str, torch.Tensor]], scratch: Path,
+             axis: int = 0) -> dict[str, torch.Tensor]:
+    """compute(rows) over rows 0..n-1 split in contiguous blocks, one a rank, each output
+    concatenated over the blocks along `axis`, on every rank: the result of compute(arange(n)).
+
+    The blocks travel through files in `scratch` (a gloo all-gather would hold a second copy of
+    every block in memory), removed once every rank has read them. Every rank must call it."""
+    world = world_size()
+    if world == 1 or n < world:
+        return compute(np.arange(n))
+    bounds = np.linspace(0, n, world + 1).round().astype(int)
+    own = compute(np.arange(bounds[rank()], bounds[rank() + 1]))
+    scratch = Path(scratch)
+    buffer = io.BytesIO()
+    torch.save(own, buffer)
+    atomic_write_bytes(scratch / f"rank-{rank()}.pt", buffer.getvalue())
+    del buffer
+    barrier()
+    blocks = [own if r == rank() else torch.load(scratch / f"rank-{r}.pt", map_location="cpu", weights_only=True)
+              for r in range(world)]
+    barrier()
+    if is_primary():
+        shutil.rmtree(scratch, ignore_errors=True)
+    return {name: torch.cat([block[name] for block in blocks], dim=axis) for name in own}

@@ -45,21 +45,22 @@ def cache_key(apr: MSTransformer, images: FrameImages, views: int, names: tuple[
 
 @torch.no_grad()
 def compute_features(apr: MSTransformer, images: FrameImages, views: int, batch_size: int,
-                     names: tuple[str, ...]) -> dict[str, torch.Tensor]:
-    """{map name: (views, N, C, h, w) CACHE_DTYPE} for `names`, of the backbone (eval mode, stopping
-    after the deepest of them) over augmented frames."""
+                     names: tuple[str, ...], rows: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+    """{map name: (views, len(rows), C, h, w) CACHE_DTYPE} for `names`, of the backbone (eval mode,
+    stopping after the deepest of them) over augmented frames `rows` (default: all)."""
     apr.backbone.eval()
-    n = len(images.labels)
+    rows = np.arange(len(images.labels)) if rows is None else np.asarray(rows)
     out: dict[str, torch.Tensor] = {}
-    batches = inference_batches(n, batch_size)
-    with tqdm(total=views * len(batches), desc="backbone features", unit="batch", leave=False) as bar:
+    batches = inference_batches(len(rows), batch_size)
+    with tqdm(total=views * len(batches), desc="backbone features", unit="batch", leave=False,
+              disable=not distributed.is_primary()) as bar:
         for view in range(views):
-            for rows in batches:
-                maps = apr.backbone.forward_features(images.train_batch(rows, epoch=view), names)
+            for at in batches:
+                maps = apr.backbone.forward_features(images.train_batch(rows[at], epoch=view), names)
                 for name, value in maps.items():
                     if name not in out:
-                        out[name] = torch.empty((views, n, *value.shape[1:]), dtype=CACHE_DTYPE)
-                    out[name][view, rows[0]:rows[-1] + 1] = value.to(CACHE_DTYPE)
+                        out[name] = torch.empty((views, len(rows), *value.shape[1:]), dtype=CACHE_DTYPE)
+                    out[name][view, at[0]:at[-1] + 1] = value.to(CACHE_DTYPE)
                 bar.update()
     return out
 
@@ -67,20 +68,25 @@ def compute_features(apr: MSTransformer, images: FrameImages, views: int, batch_
 def backbone_features(run_dir: Path, apr: MSTransformer, images: FrameImages, views: int,
                       batch_size: int, names: tuple[str, ...]) -> dict[str, torch.Tensor]:
     """compute_features, cached in RUN_DIR/cache/backbone_train.pt (recomputed when the key differs;
-    in a process group by rank 0, the others reading what it wrote)."""
+    in a process group each rank computes a block of the frames, distributed.map_rows, and rank 0
+    writes the cache)."""
     path = Path(run_dir) / "cache" / "backbone_train.pt"
     key = cache_key(apr, images, views, names)
-    with distributed.rank_zero_first():
-        if path.is_file():
-            cached = torch.load(path, map_location="cpu", weights_only=True)
-            if cached.get("key") == key:
-                log.info("backbone features: using %s", path)
-                return cached["maps"]
-        maps = compute_features(apr, images, views, batch_size, names)
+    if path.is_file():
+        cached = torch.load(path, map_location="cpu", weights_only=True)
+        if cached.get("key") == key:
+            log.info("backbone features: using %s", path)
+            return cached["maps"]
+        del cached
+    distributed.barrier()  # every rank has read the stale cache before rank 0 replaces it
+    maps = distributed.map_rows(
+        len(images.labels), lambda rows: compute_features(apr, images, views, batch_size, names, rows),
+        path.parent / "backbone_train.blocks", axis=1)
+    if distributed.is_primary():
         buffer = io.BytesIO()
         torch.save({"key": key, "maps": maps}, buffer)
         atomic_write_bytes(path, buffer.getvalue())
-        return maps
+    return maps
 
 
 def epoch_views(seed: int, epoch: int, n: int, views: int) -> np.ndarray:

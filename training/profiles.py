@@ -205,12 +205,15 @@ CPU = Profile(
     # measured better on the validation split: 0.492 m / 10.60 deg against 0.567 m / 10.98 deg frozen (12 epochs);
     # 24 epochs (x0.1 after 18) reached 0.444 m / 9.49 deg, and 0.417 m / 8.85 deg with the backbone's batch-norm
     # statistics really fixed. The same steps over 48 walks instead of 32 (16 epochs, x0.1 after 12) reached
-    # 0.346 m / 8.42 deg (reports/recipe-variants.md): coverage, not steps, is what the APR lacked. On the
-    # 32-walk benchmark alone, --set apr.optim.epochs=24 --set apr.optim.lr_step_epochs=18 gives those steps.
-    # `larpose train all --nproc 2` (two one-thread processes, the same steps) trains it in about 77 minutes.
-    apr=APRStage(optim=OptimConfig(batch_size=16, epochs=16, lr=2e-4, lr_step_epochs=12), layers=2,
+    # 0.346 m / 8.42 deg (reports/recipe-variants.md): coverage, not steps, is what the APR lacked. Over 96
+    # walks (the default bundle's data: 8 epochs, x0.1 after 6, the same 10,752 steps) it reached 0.308 m / 9.75 deg
+    # on 8 validation walks a scene against the 48 walks' 0.346 / 9.99. The epochs are set for those 96 walks:
+    # on 48, --set apr.optim.epochs=16 --set apr.optim.lr_step_epochs=12 --set pae.optim.epochs=40
+    # --set pae.optim.lr_step_epochs=30 give the same steps (the APR's 24 / 18 on the benchmark's 32 alone).
+    # `larpose train all --nproc 2` (two one-thread processes, the same steps) trains it in about 2 hours.
+    apr=APRStage(optim=OptimConfig(batch_size=16, epochs=8, lr=2e-4, lr_step_epochs=6), layers=2,
                  backbone="tune_last", feature_views=4, rot_pool=2),
-    pae=PAEStage(optim=OptimConfig(batch_size=64, epochs=40, lr=1e-3, lr_step_epochs=30)),
+    pae=PAEStage(optim=OptimConfig(batch_size=64, epochs=20, lr=1e-3, lr_step_epochs=15)),
     # RPR on cached latents: 91 ms per step of 64 with one thread, 6 x 400 steps ~ 3.6 min; CamNet pairs of the
     # 7000 frames (198k pairs) ~ 1.6 min; its test pass (APR + refinement) ~ 2-4 min.
     rpr=RPRStage(

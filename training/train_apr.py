@@ -19,7 +19,7 @@ import torch
 from larpose.pose import normalize_quat
 from models.losses import CameraPoseLoss, scene_nll_loss
 from models.ms_transformer import MSTransformer
-from training.apr_cache import compute_apr_latents, write_apr_latents
+from training.apr_cache import shared_apr_latents, write_apr_latents
 from training.datasets import FrameImages, epoch_batches, load_dataset
 from training.evaluate import headline, score
 from training.feature_cache import backbone_features, batch_maps, epoch_views
@@ -95,7 +95,8 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
         train_modules=train_modules,
     )
     test_images = FrameImages(data_dir, test.labels, profile.image)
-    latents = compute_apr_latents(model, test_images, test, profile.eval_batch_size, desc="apr test")
+    latents = shared_apr_latents(run_dir, "test", model, test_images, test, profile.eval_batch_size,
+                                 with_memory=profile.rpr.model.uses_memory)  # what a "tokens" RPR reads
     t, q = latents["pose_pred"][:, :3], normalize_quat(latents["pose_pred"][:, 3:].astype(np.float64))
     estimates = {"apr": np.concatenate([t, q], axis=-1).astype(np.float64), "scene": latents["scene_pred"]}
     metrics = {"test": score(estimates, test, scene_list)}

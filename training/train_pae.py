@@ -41,7 +41,9 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     scene_list, train, test = load_dataset(data_dir, subset, profile.seed)
     parents = parent_record(run_dir, "apr", data_dir=data_dir, scene_list=scene_list)
     apr = frozen(load_model(run_dir / "apr.pt", "apr"))
-    cache = {k: torch.from_numpy(v) for k, v in apr_latents(run_dir, "train", apr, data_dir, train, profile).items()}
+    # With the image tokens a "tokens" RPR reads, so that its stage finds this pass's cache.
+    latents = apr_latents(run_dir, "train", apr, data_dir, train, profile, with_memory=profile.rpr.model.uses_memory)
+    cache = {k: torch.from_numpy(v) for k, v in latents.items()}
     config = stage.model_config(len(scene_list), apr.config.d_model)
     torch.manual_seed(profile.seed)
     pae = PoseAutoEncoder(config)

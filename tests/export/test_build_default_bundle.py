@@ -80,3 +80,11 @@ def test_rejects_an_unknown_quantization(tmp_path):
     assert done.returncode == 2
     assert "QUANTIZE must be int8 or none" in done.stderr
     assert not (tmp_path / "work").exists()
+
+
+@pytest.mark.parametrize("extra", ["16", "16@", "0@21", "16@21 x@3"])
+def test_rejects_a_malformed_set_of_extra_walks(tmp_path, extra):
+    done = _run(tmp_path / "work", tmp_path / "out", EXTRA=extra)
+    assert done.returncode == 2
+    assert "EXTRA takes WALKS@SEED sets" in done.stderr
+    assert not (tmp_path / "work").exists()

@@ -3,7 +3,8 @@
 The toy tests run training.loop.run_epochs in two ranks and check it against one process: each
 rank trains on half the rows of every batch, and their averaged gradients take the steps one
 process takes over the whole batches (and not those of either half alone); a resumed two-rank run
-equals an uninterrupted one. The CLI test runs ``larpose train apr --profile smoke --nproc 2`` on
+equals an uninterrupted one. Two ranks share the caches of a frozen model's outputs (backbone
+maps, APR latents) block by block and each ends with what one process computes. The CLI test runs ``larpose train apr --profile smoke --nproc 2`` on
 the tiny dataset and gets the one-process APR.
 """
 
@@ -21,9 +22,12 @@ from torch import nn  # noqa: E402
 from larpose.errors import CheckpointError  # noqa: E402
 from training import distributed  # noqa: E402
 from training.checkpoint import load_checkpoint  # noqa: E402
-from training.datasets import epoch_batches  # noqa: E402
+from models.ms_transformer import MSTransformer  # noqa: E402
+from training.apr_cache import apr_latents, cached_apr_latents, compute_apr_latents  # noqa: E402
+from training.datasets import FrameImages, epoch_batches, load_dataset  # noqa: E402
+from training.feature_cache import backbone_features, compute_features  # noqa: E402
 from training.loop import run_epochs  # noqa: E402
-from training.profiles import OptimConfig  # noqa: E402
+from training.profiles import SMOKE, OptimConfig  # noqa: E402
 
 ROWS, BATCH = 48, 4  # 12 batches an epoch, 2 rows of each per rank
 EPOCHS = 3
@@ -108,6 +112,46 @@ def test_two_rank_run_resumes_as_one_uninterrupted(two_rank_root, tmp_path):
     # One process cannot resume a two-process run: its steps would differ.
     with pytest.raises(CheckpointError, match="trained with 2 process"):
         _toy(two_rank_root / "full", EPOCHS + 1)
+
+
+def _smoke_apr_and_frames(data_dir: Path):
+    scenes, train, _ = load_dataset(data_dir)
+    torch.manual_seed(0)
+    apr = MSTransformer.build(SMOKE.apr.model_config(len(scenes))).eval()
+    return apr, FrameImages(data_dir, train.labels, SMOKE.image, seed=5), train
+
+
+def _two_rank_caches(data_dir: Path, root: Path) -> None:
+    """Rank work for the launcher: the backbone maps and APR latents of the training frames, cached in
+    root, and what each rank got back in root/rank-<r>.pt."""
+    apr, images, train = _smoke_apr_and_frames(data_dir)
+    maps = backbone_features(root, apr, images, views=2, batch_size=3, names=("reduction_4", "reduction_3"))
+    latents = apr_latents(root, "train", apr, data_dir, train, SMOKE, with_memory=True)
+    torch.save({"maps": maps, "latents": {k: torch.from_numpy(v) for k, v in latents.items()}},
+               root / f"rank-{distributed.rank()}.pt")
+
+
+def test_two_ranks_share_the_cached_outputs_of_a_frozen_model(tiny_dataset, tmp_path):
+    apr, images, train = _smoke_apr_and_frames(tiny_dataset)
+    torch.save(apr.state_dict(), tmp_path / "apr.pt")  # what the latents' cache key names
+    distributed.launch(2, _two_rank_caches, tiny_dataset, tmp_path)
+    with torch.no_grad():
+        maps = compute_features(apr, images, 2, 3, ("reduction_4", "reduction_3"))
+    latents = compute_apr_latents(apr, FrameImages(tiny_dataset, train.labels, SMOKE.image), train, 3,
+                                  with_memory=True)
+    written = torch.load(tmp_path / "cache" / "backbone_train.pt", weights_only=True)["maps"]
+    for got in [written] + [torch.load(tmp_path / f"rank-{r}.pt", weights_only=True)["maps"] for r in (0, 1)]:
+        assert set(got) == set(maps)
+        for name, value in maps.items():
+            assert got[name].shape == value.shape == (2, len(train), *value.shape[2:])
+            torch.testing.assert_close(got[name].float(), value.float(), atol=2e-3, rtol=1e-3)
+    cached = cached_apr_latents(tmp_path, "train", train, SMOKE.image, with_memory=True)
+    for got in [cached] + [{k: v.numpy() for k, v in torch.load(tmp_path / f"rank-{r}.pt", weights_only=True)
+                            ["latents"].items()} for r in (0, 1)]:
+        assert set(got) == set(latents)
+        for name, value in latents.items():
+            np.testing.assert_allclose(got[name].astype(np.float64), value.astype(np.float64), atol=2e-3, rtol=1e-3)
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == ["apr_latents_train.pt", "backbone_train.pt"]
 
 
 def test_train_apr_smoke_with_two_processes(tiny_dataset, smoke_run, tmp_path):

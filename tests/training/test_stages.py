@@ -185,6 +185,26 @@ def test_rpr_paper_mode_fine_tunes_its_own_visual_encoder_on_perturbed_pairs(smo
                                                      load_model(run / "pae.pt", "pae").state_dict().values()))
 
 
+def test_pae_stage_caches_the_image_tokens_a_tokens_rpr_reads(smoke_run, tiny_dataset, tmp_path, monkeypatch):
+    from training import apr_cache, train_rpr
+
+    run = _run_with_parents(smoke_run, tmp_path, "apr")
+    (run / "cache" / "apr_latents_train.pt").unlink(missing_ok=True)
+    rpr_model = dataclasses.replace(SMOKE.rpr.model, visual_encoder="tokens")
+    optim = dataclasses.replace(SMOKE.rpr.optim, epochs=1, max_steps_per_epoch=2)
+    profile = _variant(rpr={"model": rpr_model, "optim": optim, "eval_iterations": 1})
+    train_pae.main(profile, tiny_dataset, run)
+    _, train, _ = load_dataset(tiny_dataset)
+    assert apr_cache.cached_apr_latents(run, "train", train, SMOKE.image, with_memory=True) is not None
+    computed = []
+    shared = apr_cache.shared_apr_latents
+    monkeypatch.setattr(apr_cache, "shared_apr_latents",
+                        lambda run_dir, split_name, *a, **k: computed.append(split_name) or shared(run_dir, split_name, *a, **k))
+    ckpt = load_checkpoint(train_rpr.main(profile, tiny_dataset, run), "pae_rpr")
+    assert "train" not in computed  # the RPR stage read the PAE stage's pass over the training frames
+    assert ckpt["model_config"]["visual_encoder"] == "tokens"
+
+
 def test_cli_refuses_to_keep_a_stage_trained_with_other_settings(smoke_run, tiny_dataset, capsys):
     args = ["train", "apr", "--data", str(tiny_dataset), "--profile", "smoke", "--out", str(smoke_run)]
     assert cli_main(args + ["--subset", "0.5"]) == 1
