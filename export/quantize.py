@@ -24,7 +24,6 @@ and CPUs without VNNI stop saturating.
 from __future__ import annotations
 
 import logging
-import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
@@ -38,6 +37,7 @@ from larpose.bundle import (
     REFINE_UNROLLED,
     BundleManifest,
     bundle_id_for,
+    copy_bundle_files,
     graph_spec,
     load_manifest,
     write_bundle,
@@ -120,9 +120,7 @@ def _rewrite_graphs(src_dir: str | Path, out_dir: str | Path, manifest: BundleMa
             specs[name] = graph_spec(tmp, spec.file, inputs, outputs)
         if manifest.unrolled_iterations is not None:
             specs[REFINE_UNROLLED] = write_unrolled(tmp, specs["refine_step"], manifest.unrolled_iterations)
-        for file in [s.file for s in manifest.samples] + ([manifest.scene_map.file] if manifest.scene_map else []):
-            (tmp / file).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src_dir / file, tmp / file)
+        copy_bundle_files(src_dir, tmp, manifest.asset_files())
         return manifest.model_copy(update={"bundle_id": bundle_id_for(specs), "created_utc": utc_now(),
                                            "graphs": specs, **update})
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +30,7 @@ from larpose.bundle import (
     BundleManifest,
     GraphSpec,
     bundle_id_for,
+    copy_bundle_files,
     graph_spec,
     load_manifest,
     write_bundle,
@@ -173,10 +173,8 @@ def add_unrolled(src_dir: str | Path, out_dir: str | Path, steps: int, overwrite
 
     def build(tmp: Path) -> BundleManifest:
         graphs = {name: spec for name, spec in manifest.graphs.items() if name != REFINE_UNROLLED}
-        for file in [f for name, spec in graphs.items() for f in (spec.file, *(d.file for d in spec.data_files))] \
-                + [s.file for s in manifest.samples] + ([manifest.scene_map.file] if manifest.scene_map else []):
-            (tmp / file).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src_dir / file, tmp / file)
+        graph_files = [f for spec in graphs.values() for f in (spec.file, *(d.file for d in spec.data_files))]
+        copy_bundle_files(src_dir, tmp, graph_files + manifest.asset_files())
         graphs[REFINE_UNROLLED] = write_unrolled(tmp, graphs["refine_step"], steps)
         return manifest.model_copy(update={"graphs": graphs, "bundle_id": bundle_id_for(graphs)})
 

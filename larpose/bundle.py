@@ -34,6 +34,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 from collections.abc import Callable, Iterable
 from pathlib import Path, PurePosixPath
 from typing import Any, Literal
@@ -312,6 +313,10 @@ class BundleManifest(_Strict):
         """Every bundle-relative file the manifest lists (graphs, data files, scene map, samples)."""
         return [f.file for f in self.checksummed_files()] + [s.file for s in self.samples]
 
+    def asset_files(self) -> list[str]:
+        """The bundle-relative files besides the graphs: the sample images and the scene map."""
+        return [s.file for s in self.samples] + ([self.scene_map.file] if self.scene_map is not None else [])
+
 
 def bundle_id_for(graphs: dict[str, GraphSpec]) -> str:
     """'larpose-' + the first 12 hex digits of a sha256 over the graphs' names and digests."""
@@ -392,6 +397,13 @@ def load_manifest(bundle_dir: str | Path, verify: bool = True) -> BundleManifest
 def write_manifest(bundle_dir: str | Path, manifest: BundleManifest) -> Path:
     """Write ``manifest.json`` atomically into `bundle_dir`; returns its path."""
     return atomic_write_text(Path(bundle_dir) / MANIFEST_NAME, manifest.model_dump_json(indent=2) + "\n")
+
+
+def copy_bundle_files(src_dir: str | Path, dst_dir: str | Path, files: Iterable[str]) -> None:
+    """Copy the bundle-relative `files` of `src_dir` into `dst_dir`, creating their folders."""
+    for file in files:
+        (Path(dst_dir) / file).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(Path(src_dir) / file, Path(dst_dir) / file)
 
 
 def write_bundle(
