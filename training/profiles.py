@@ -6,10 +6,10 @@ every checkpoint as ``train_config``.
 
 - ``smoke``: tiny inputs and a handful of steps; trains every stage on a tiny dataset in about a
   minute (the tests use it).
-- ``cpu``: sized so apr + pae + rpr train on the default bundle's data (the rendered benchmark's 7
-  scenes x 32 training walks plus 16 more a scene, 10,752 frames at 320x240) within 90 minutes on
-  two cores with ``--nproc 2`` (about 77 minutes measured, backbone cache included; one process
-  takes about 1.4x as long).
+- ``cpu``: the default bundle's recipe, for its data (the rendered benchmark's 7 scenes x 32
+  training walks plus 64 more a scene, 21,504 frames at 320x240) on two cores with ``--nproc 2``
+  (about 2 h 15 min measured before the ranks shared the caches' passes; 77 minutes on 48 walks
+  with twice the epochs; one process takes about 1.4x as long).
 - ``paper``: the paper's recipe (224 crop from 256, 6/6 layers, batch 8, Adam 1e-4 eps 1e-10
   wd 1e-4, StepLR 10/0.1, 30 epochs; RPR 2 layers on CamNet pairs, its own fine-tuned MS-Transformer).
 """
