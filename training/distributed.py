@@ -49,8 +49,8 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 COLLECTIVE_TIMEOUT = datetime.timedelta(hours=2)
-"""How long a rank waits in a collective: long enough for rank 0 to build a stage's caches
-(backbone maps, APR latents, pairs) while the others wait at the barrier."""
+"""How long a rank waits in a collective: long enough for rank 0 to build the CamNet pairs, or for the
+slowest rank to finish its block of a shared pass (map_rows), while the others wait at the barrier."""
 
 
 def rank() -> int:
