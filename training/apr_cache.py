@@ -9,16 +9,15 @@ frame list, the input size) decides whether a cache is still valid.
 from __future__ import annotations
 
 import hashlib
-import io
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from larpose.fsio import atomic_write_bytes
 from models.ms_transformer import MSTransformer
 from training import distributed
+from training.checkpoint import save_tensors
 from training.datasets import FrameImages, Split, inference_batches
 from larpose.provenance import file_sha256
 from training.profiles import Profile
@@ -103,7 +102,6 @@ def apr_latents(run_dir: Path, split_name: str, apr: MSTransformer, data_dir: Pa
     cached = cached_apr_latents(run_dir, split_name, split, profile.image, with_memory)
     if cached is not None:
         return cached
-    distributed.barrier()  # every rank has read the stale cache before rank 0 replaces it
     images = FrameImages(data_dir, split.labels, profile.image)
     latents = shared_apr_latents(run_dir, split_name, apr, images, split, profile.eval_batch_size, with_memory)
     write_apr_latents(run_dir, split_name, split, profile, latents)
@@ -121,7 +119,5 @@ def write_apr_latents(run_dir: Path, split_name: str, split: Split, profile: Pro
     path = cache_path(run_dir, split_name)
     if not distributed.is_primary():
         return path
-    buffer = io.BytesIO()
     key = cache_key(run_dir / "apr.pt", split, profile.image)
-    torch.save(dict({k: torch.from_numpy(v) for k, v in latents.items()}, key=key), buffer)
-    return atomic_write_bytes(path, buffer.getvalue())
+    return save_tensors(path, dict({k: torch.from_numpy(v) for k, v in latents.items()}, key=key))

@@ -40,6 +40,13 @@ def dataset_info(data_dir: str | Path) -> dict[str, str]:
     return {"dir": str(Path(data_dir).resolve()), "hash": dataset_labels_hash(data_dir)}
 
 
+def save_tensors(path: str | Path, obj: Any) -> Path:
+    """torch.save `obj` (tensors and plain Python values) to memory, then write it to `path` atomically."""
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
 def save_checkpoint(path: str | Path, checkpoint: dict[str, Any]) -> Path:
     """Validate the contract keys, torch.save to memory, check that ``weights_only`` loading reads
     it back (only tensors and plain Python values inside), then write atomically."""

@@ -28,7 +28,6 @@ from __future__ import annotations
 import contextlib
 import datetime
 import hashlib
-import io
 import logging
 import os
 import shutil
@@ -43,7 +42,7 @@ import torch
 import torch.distributed as dist
 
 from larpose.errors import CheckpointError, DistributedError, LarposeError
-from larpose.fsio import atomic_write_bytes
+from training.checkpoint import save_tensors
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -256,10 +255,7 @@ def map_rows(n: int, compute: Callable[[np.ndarray], dict[str, torch.Tensor]], s
     bounds = np.linspace(0, n, world + 1).round().astype(int)
     own = compute(np.arange(bounds[rank()], bounds[rank() + 1]))
     scratch = Path(scratch)
-    buffer = io.BytesIO()
-    torch.save(own, buffer)
-    atomic_write_bytes(scratch / f"rank-{rank()}.pt", buffer.getvalue())
-    del buffer
+    save_tensors(scratch / f"rank-{rank()}.pt", own)
     barrier()
     blocks = [own if r == rank() else torch.load(scratch / f"rank-{r}.pt", map_location="cpu", weights_only=True)
               for r in range(world)]

@@ -13,7 +13,6 @@ seed, map names) decides whether a cache is still valid.
 from __future__ import annotations
 
 import hashlib
-import io
 import logging
 from pathlib import Path
 
@@ -21,9 +20,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from larpose.fsio import atomic_write_bytes
 from models.ms_transformer import MSTransformer
 from training import distributed
+from training.checkpoint import save_tensors
 from training.datasets import FrameImages, inference_batches
 
 log = logging.getLogger(__name__)
@@ -78,14 +77,11 @@ def backbone_features(run_dir: Path, apr: MSTransformer, images: FrameImages, vi
             log.info("backbone features: using %s", path)
             return cached["maps"]
         del cached
-    distributed.barrier()  # every rank has read the stale cache before rank 0 replaces it
     maps = distributed.map_rows(
         len(images.labels), lambda rows: compute_features(apr, images, views, batch_size, names, rows),
         path.parent / "backbone_train.blocks", axis=1)
-    if distributed.is_primary():
-        buffer = io.BytesIO()
-        torch.save({"key": key, "maps": maps}, buffer)
-        atomic_write_bytes(path, buffer.getvalue())
+    if distributed.is_primary():  # after map_rows: every rank has read the stale cache, if any
+        save_tensors(path, {"key": key, "maps": maps})
     return maps
 
 

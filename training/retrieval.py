@@ -15,7 +15,6 @@ RUN_DIR/cache/retrieval_<split>.pt, keyed by both.
 from __future__ import annotations
 
 import hashlib
-import io
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -24,9 +23,9 @@ import torch
 from tqdm import tqdm
 
 from larpose.data.coverage import nearest_views
-from larpose.fsio import atomic_write_bytes
 from larpose.pose import quat_mean
 from models.efficientnet_lite import IMAGENET_WEIGHTS_MEAN, IMAGENET_WEIGHTS_STD, EfficientNetLite0, load_imagenet_weights
+from training.checkpoint import save_tensors
 from training.datasets import Split, inference_batches
 from training.transforms import load_rgb, normalize, resize_shorter, to_tensor
 
@@ -87,9 +86,7 @@ def cached_descriptors(run_dir: Path, split_name: str, data_dir: Path, split: Sp
         if cached.get("key") == key:
             return cached["descriptors"].numpy()
     descriptors = describe(data_dir, split.labels.img_path, desc=f"retrieval descriptors ({split_name})")
-    buffer = io.BytesIO()
-    torch.save({"key": key, "descriptors": torch.from_numpy(descriptors)}, buffer)
-    atomic_write_bytes(path, buffer.getvalue())
+    save_tensors(path, {"key": key, "descriptors": torch.from_numpy(descriptors)})
     return descriptors
 
 
