@@ -175,19 +175,33 @@ async def shared_app(tiny_bundle: Path) -> AsyncIterator[RunningApp]:
         yield running
 
 
+def clean_env() -> dict[str, str]:
+    """This process's environment without any LARPOSE_* variable."""
+    return {k: v for k, v in os.environ.items() if not k.startswith("LARPOSE_")}
+
+
+@dataclass
+class ServedProcess:
+    """A ``larpose serve`` subprocess: where it listens; its log and exit code once it has stopped."""
+
+    base: str
+    port: int
+    log: str = ""
+    returncode: int | None = None
+
+
 @contextmanager
 def larpose_serve(bundle_dir: Path, *flags: str, ready_timeout_s: float = 90,
-                  env: dict[str, str] | None = None) -> Iterator[str]:
-    """A real ``larpose serve`` subprocess on a free loopback port, until ready; yields its base URL
-    and stops it with SIGTERM (its log is in the failure message when it exits early). `env`: the
-    only LARPOSE_* variables it sees."""
+                  env: dict[str, str] | None = None) -> Iterator[ServedProcess]:
+    """A real ``larpose serve`` subprocess on a free loopback port, until ready, stopped with SIGTERM
+    (its log is in the failure message when it exits early). `flags` come after the defaults
+    (``--warmup-runs 1``) and so override them; `env`: the only LARPOSE_* variables it sees."""
     port = free_port()
-    base = f"http://127.0.0.1:{port}"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("LARPOSE_")} | (env or {})
+    served = ServedProcess(base=f"http://127.0.0.1:{port}", port=port)
     server = subprocess.Popen(
         [sys.executable, "-m", "larpose.cli", "serve", "--bundle", str(bundle_dir), "--port", str(port),
          "--warmup-runs", "1", *flags],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=clean_env() | (env or {}),
     )
     try:
         deadline = time.monotonic() + ready_timeout_s
@@ -195,21 +209,22 @@ def larpose_serve(bundle_dir: Path, *flags: str, ready_timeout_s: float = 90,
             if server.poll() is not None:
                 pytest.fail(f"larpose serve exited with {server.returncode}:\n{server.communicate()[0]}")
             try:
-                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+                if httpx.get(f"{served.base}/readyz", timeout=2).status_code == 200:
                     break
             except httpx.TransportError:
                 pass
             if time.monotonic() > deadline:
                 pytest.fail(f"larpose serve not ready after {ready_timeout_s} s")
             time.sleep(0.2)
-        yield base
+        yield served
     finally:
         server.send_signal(signal.SIGTERM)
         try:
-            server.communicate(timeout=30)
+            served.log = server.communicate(timeout=30)[0]
         except subprocess.TimeoutExpired:
             server.kill()
-            server.communicate()
+            served.log = server.communicate()[0]
+        served.returncode = server.returncode
 
 
 def metric_samples(text: str) -> dict[tuple[str, tuple], float]:

@@ -30,8 +30,8 @@ def rng_module() -> np.random.Generator:
 
 @pytest.fixture(scope="module")
 def server(tiny_bundle):
-    with larpose_serve(tiny_bundle, "--threads", "1", "--max-batch", str(MAX_BATCH)) as base:
-        yield base
+    with larpose_serve(tiny_bundle, "--threads", "1", "--max-batch", str(MAX_BATCH)) as served:
+        yield served.base
 
 
 @pytest.fixture(scope="module")

@@ -75,16 +75,16 @@ class Tab:
 def mapped_server() -> Iterator[str]:
     """The committed default bundle (it carries its scene map), ground truth shown."""
     assert load_manifest(DEFAULT_BUNDLE_DIR).scene_map is not None
-    with larpose_serve(DEFAULT_BUNDLE_DIR, env={"LARPOSE_MODEL_DETAILS": "true"}) as base:
-        yield base
+    with larpose_serve(DEFAULT_BUNDLE_DIR, env={"LARPOSE_MODEL_DETAILS": "true"}) as served:
+        yield served.base
 
 
 @pytest.fixture(scope="module")
 def plain_server(tmp_path_factory) -> Iterator[str]:
     """The default bundle without its scene map, no ground truth shown (a bundle exported before maps)."""
     bundle = copy_bundle(DEFAULT_BUNDLE_DIR, tmp_path_factory.mktemp("page") / "bundle", scene_map=False)
-    with larpose_serve(bundle) as base:
-        yield base
+    with larpose_serve(bundle) as served:
+        yield served.base
 
 
 def _localized(tab: Tab, submit) -> dict:

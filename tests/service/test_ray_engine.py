@@ -27,8 +27,8 @@ READY_TIMEOUT_S = 240
 def ray_server(tiny_bundle: Path) -> Iterator[str]:
     """A real `larpose serve --engine ray --replicas 2`; ready only once both replicas are."""
     with larpose_serve(tiny_bundle, "--engine", "ray", "--replicas", "2", "--threads", "1",
-                       ready_timeout_s=READY_TIMEOUT_S) as base:
-        yield base
+                       ready_timeout_s=READY_TIMEOUT_S) as served:
+        yield served.base
 
 
 def _single(response: httpx.Response, name: str) -> str:

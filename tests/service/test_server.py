@@ -1,24 +1,17 @@
 """Out of process: the service never imports torch, and a real `larpose serve` answers on loopback."""
 
 import json
-import os
-import signal
 import socket
 import subprocess
 import sys
 import textwrap
-import time
 
 import httpx
 import pytest
 
-from tests.service.conftest import free_port
+from tests.service.conftest import clean_env, larpose_serve
 
 READY_TIMEOUT_S = 90
-
-
-def _clean_env() -> dict[str, str]:
-    return {k: v for k, v in os.environ.items() if not k.startswith("LARPOSE_")}
 
 
 def test_service_never_imports_torch(tiny_bundle):
@@ -44,14 +37,14 @@ def test_service_never_imports_torch(tiny_bundle):
         assert not heavy, heavy
         """
     )
-    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=_clean_env())
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=clean_env())
     assert run.returncode == 0, run.stderr
 
 
 def test_serve_refuses_a_missing_bundle(tmp_path):
     missing = tmp_path / "no-bundle"
     run = subprocess.run([sys.executable, "-m", "larpose.cli", "serve", "--bundle", str(missing)],
-                         capture_output=True, text=True, timeout=60, env=_clean_env())
+                         capture_output=True, text=True, timeout=60, env=clean_env())
     assert run.returncode == 1
     assert run.stderr.strip() == f"larpose: error: {missing}: bundle folder does not exist"
 
@@ -87,28 +80,10 @@ def _slow_headers_after_answers(port: int) -> tuple[bytes, bytes]:
 
 @pytest.mark.parametrize("http", ["httptools", "h11"])
 def test_real_server(tiny_bundle, sample_png, http):
-    port = free_port()
-    base = f"http://127.0.0.1:{port}"
-    server = subprocess.Popen(
-        [sys.executable, "-m", "larpose.cli", "serve", "--bundle", str(tiny_bundle), "--port", str(port),
-         "--http", http, "--threads", "1", "--warmup-runs", "1", "--max-body-bytes", "100000", "--header-timeout", "1",
-         "--body-timeout", "1", "--shutdown-timeout", "5"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_clean_env(),
-    )
-    try:
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        while True:
-            if server.poll() is not None:
-                pytest.fail(f"larpose serve exited with {server.returncode}:\n{server.communicate()[0]}")
-            try:
-                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                pytest.fail(f"larpose serve not ready after {READY_TIMEOUT_S} s")
-            time.sleep(0.2)
-
+    with larpose_serve(tiny_bundle, "--http", http, "--threads", "1", "--max-body-bytes", "100000",
+                       "--header-timeout", "1", "--body-timeout", "1", "--shutdown-timeout", "5",
+                       ready_timeout_s=READY_TIMEOUT_S) as served:
+        base, port = served.base, served.port
         r = httpx.post(f"{base}/v1/localize", params={"iterations": 1, "trace": "true"},
                        files={"image": ("q.png", sample_png, "image/png")}, headers={"X-Request-ID": "real-1"},
                        timeout=30)
@@ -136,13 +111,6 @@ def test_real_server(tiny_bundle, sample_png, http):
         metrics = httpx.get(f"{base}/metrics", timeout=10).text
         assert 'larpose_http_requests_total{method="POST",route="/v1/localize",status="200"} 1.0' in metrics
         assert httpx.get(f"{base}/v2/health/live", timeout=10).status_code == 200
-    finally:
-        server.send_signal(signal.SIGTERM)
-        try:
-            log, _ = server.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            log, _ = server.communicate()
-    assert server.returncode == 0, log  # a clean drain exits 0, not 143
-    assert "Traceback" not in log, log
-    assert "Application shutdown complete." in log
+    assert served.returncode == 0, served.log  # a clean drain exits 0, not 143
+    assert "Traceback" not in served.log, served.log
+    assert "Application shutdown complete." in served.log

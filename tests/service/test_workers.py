@@ -16,7 +16,8 @@ def _scrape(base: str) -> dict:
 
 
 def test_metrics_are_summed_over_two_workers(tiny_bundle, sample_png):
-    with larpose_serve(tiny_bundle, "--workers", "2", "--threads", "1") as base:
+    with larpose_serve(tiny_bundle, "--workers", "2", "--threads", "1") as served:
+        base = served.base
         deadline = time.monotonic() + 90
         while _scrape(base).get(("larpose_workers_ready", ()), 0) < 2:  # /readyz answers with the first worker
             assert time.monotonic() < deadline, "the second worker never became ready"
