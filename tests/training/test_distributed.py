@@ -176,6 +176,9 @@ def test_train_apr_smoke_with_two_processes(tiny_dataset, smoke_run, tmp_path):
     assert set(two) == set(one) | {"distributed"}
     load_model(run_dir / "apr.pt", "apr")
     assert _max_difference(two["state_dict"], one["state_dict"]) < 1e-3
-    assert [h["loss"] for h in two["history"]] == pytest.approx([h["loss"] for h in one["history"]], rel=1e-4)
+    # Absolute as well as relative: the learned loss weights take the loss near zero (0.13 by the third epoch),
+    # where the ranks' other summation order (1.6e-5 on one CPU) exceeds a purely relative 1e-4.
+    assert [h["loss"] for h in two["history"]] == pytest.approx([h["loss"] for h in one["history"]], rel=1e-4,
+                                                                abs=1e-4)
     assert two["metrics"]["test"] and (run_dir / "apr_metrics.json").is_file()
     assert sorted(p.name for p in run_dir.iterdir()) == ["apr.pt", "apr_metrics.json", "cache"]
