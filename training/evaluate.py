@@ -176,9 +176,12 @@ def evaluate_pae(apr: MSTransformer, pae: PoseAutoEncoder, latents: dict[str, np
     """How well the PAE stands in for the APR on frames whose APR outputs are cached in `latents`
     (see train_pae.apr_latents): the reference's test (APR estimate and argmax scene -> PAE -> APR
     heads) and the ground-truth reading (GT pose and scene -> PAE -> heads), each scored against
-    the ground truth, plus the mean squared latent distance of both to the APR's own latents."""
+    the ground truth, plus the mean squared latent distance of both to the APR's own latents. The
+    estimate's quaternion is normalised first, as the refiner reads it (the reference passes the raw
+    one, which a PAE distilled from unit ground-truth quaternions decodes tens of degrees off)."""
     pae.eval()
-    est = torch.from_numpy(latents["pose_pred"])
+    raw = torch.from_numpy(latents["pose_pred"])
+    est = pose_torch.join_pose(raw[:, :3], pose_torch.normalize_quat(raw[:, 3:]))
     scene_pred = torch.from_numpy(latents["scene_pred"])
     gt = torch.from_numpy(split.poses)
     scene_gt = torch.from_numpy(split.scene_ids)

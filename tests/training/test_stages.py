@@ -69,6 +69,13 @@ def test_pae_fit_brings_its_latents_close_to_the_aprs(smoke_run, tiny_dataset):
     mse_trained = evaluate_pae(apr, trained, latents, train, scene_list)["pae_from_ground_truth"]["latent_mse"]
     mse_untrained = evaluate_pae(apr, untrained, latents, train, scene_list)["pae_from_ground_truth"]["latent_mse"]
     assert mse_trained < mse_untrained / 5
+    # The APR estimate goes in as the refiner reads it, its quaternion normalised: scaling the raw
+    # quaternion changes nothing.
+    scaled = dict(latents, pose_pred=np.concatenate([latents["pose_pred"][:, :3], 3 * latents["pose_pred"][:, 3:]], 1))
+    reading, of_scaled = (evaluate_pae(apr, trained, x, train, scene_list)["pae_from_apr_estimate"]
+                          for x in (latents, scaled))
+    assert of_scaled["mean_of_medians"] == pytest.approx(reading["mean_of_medians"], rel=1e-5)
+    assert of_scaled["latent_mse"] == pytest.approx(reading["latent_mse"], rel=1e-5)
 
 
 def test_frozen_parts_are_cached_and_not_changed(smoke_run):
