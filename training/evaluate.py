@@ -180,8 +180,7 @@ def evaluate_pae(apr: MSTransformer, pae: PoseAutoEncoder, latents: dict[str, np
     estimate's quaternion is normalised first, as the refiner reads it (the reference passes the raw
     one, which a PAE distilled from unit ground-truth quaternions decodes tens of degrees off)."""
     pae.eval()
-    raw = torch.from_numpy(latents["pose_pred"])
-    est = pose_torch.join_pose(raw[:, :3], pose_torch.normalize_quat(raw[:, 3:]))
+    est = _unit_pose(torch.from_numpy(latents["pose_pred"]))
     scene_pred = torch.from_numpy(latents["scene_pred"])
     gt = torch.from_numpy(split.poses)
     scene_gt = torch.from_numpy(split.scene_ids)
