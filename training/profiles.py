@@ -8,8 +8,7 @@ every checkpoint as ``train_config``.
   minute (the tests use it).
 - ``cpu``: the default bundle's recipe, for its data (the rendered benchmark's 7 scenes x 32
   training walks plus 64 more a scene, 21,504 frames at 320x240) on two cores with ``--nproc 2``
-  (105 min measured in one run, 70 % of it the APR's steps; 77 minutes on 48 walks with twice the
-  epochs; one process takes about 1.4x as long).
+  (86 min measured in one run, 69 % of it the APR's steps; one process takes about 1.4x as long).
 - ``paper``: the paper's recipe (224 crop from 256, 6/6 layers, batch 8, Adam 1e-4 eps 1e-10
   wd 1e-4, StepLR 10/0.1, 30 epochs; RPR 2 layers on CamNet pairs, its own fine-tuned MS-Transformer).
 """
@@ -209,9 +208,11 @@ CPU = Profile(
     # walks (the default bundle's data: 8 epochs, x0.1 after 6, the same 10,752 steps) it reached 0.308 m / 9.75 deg
     # on 8 validation walks a scene against the 48 walks' 0.346 / 9.99. The epochs are set for those 96 walks:
     # on 48, --set apr.optim.epochs=16 --set apr.optim.lr_step_epochs=12 --set pae.optim.epochs=40
-    # --set pae.optim.lr_step_epochs=30 give the same steps (the APR's 24 / 18 on the benchmark's 32 alone).
-    # `larpose train all --nproc 2` (two one-thread processes, the same steps) trains it in 105 min (session 12).
-    apr=APRStage(optim=OptimConfig(batch_size=16, epochs=8, lr=2e-4, lr_step_epochs=6), layers=2,
+    # --set pae.optim.lr_step_epochs=30 see the same samples (the APR's 24 / 18 on the benchmark's 32 alone).
+    # Batch 32 at lr 3e-4 (half the steps; each --nproc 2 rank's share 16 instead of 8) trains in 86 min where
+    # batch 16 at 2e-4 took 105 (`train all --nproc 2`, one run each) and lands within the two batch-16 seeds'
+    # spread: 0.306 m / 10.06 deg against 0.308 / 9.75 and 0.320 / 9.99 (reports/recipe-variants.md, "Batch 32").
+    apr=APRStage(optim=OptimConfig(batch_size=32, epochs=8, lr=3e-4, lr_step_epochs=6), layers=2,
                  backbone="tune_last", feature_views=4, rot_pool=2),
     pae=PAEStage(optim=OptimConfig(batch_size=64, epochs=20, lr=1e-3, lr_step_epochs=15)),
     # RPR on cached latents: 91 ms per step of 64 with one thread, 6 x 400 steps ~ 3.6 min; CamNet pairs of the

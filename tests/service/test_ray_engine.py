@@ -43,18 +43,31 @@ async def test_two_replicas_answer_concurrent_clients_with_the_uvicorn_engines_p
                                                                                     sample_png):
     params = {"iterations": 2}
     answers: list[httpx.Response] = []
+    overloaded: list[httpx.Response] = []
 
     async def client() -> None:
+        # Ray's balancing is best effort (its view of a replica's load can lag), so a burst can fill one
+        # replica's gate while the other has room: the client retries a 503 `overloaded`, as the API asks.
         async with httpx.AsyncClient(base_url=ray_server, timeout=60) as http:
             for _ in range(REQUESTS_PER_CLIENT):
-                answers.append(await http.post("/v1/localize", params=params, content=sample_png,
-                                               headers={"content-type": "image/png"}))
+                while True:
+                    answer = await http.post("/v1/localize", params=params, content=sample_png,
+                                             headers={"content-type": "image/png"})
+                    if answer.status_code != 503 or answer.json()["code"] != "overloaded":
+                        break
+                    assert answer.headers["retry-after"] == "1"
+                    overloaded.append(answer)
+                    await anyio.sleep(0.05)
+                answers.append(answer)
 
     async with anyio.create_task_group() as group:
         for _ in range(CLIENTS):
             group.start_soon(client)
     assert [r.status_code for r in answers] == [200] * CLIENTS * REQUESTS_PER_CLIENT, \
         [r.text for r in answers if r.status_code != 200][:2]
+    # 4 clients against 2 replicas of 3 slots each: a retry after a burst now and then, not one a round (as
+    # when one replica took every request).
+    assert len(overloaded) < REQUESTS_PER_CLIENT, [r.text for r in overloaded][:2]
     replicas = {_single(r, REPLICA_HEADER) for r in answers}
     assert len(replicas) == 2, replicas  # both replicas took part
     async with running_app(make_settings(tiny_bundle)) as uvicorn_app:
