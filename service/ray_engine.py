@@ -6,6 +6,10 @@ warms the bundle once in its lifespan, with onnxruntime intra-op threads sized t
 cores, and answers every route exactly as the uvicorn engine does, plus the header
 ``x-larpose-replica`` naming the replica. Ray's HTTP proxy (a uvicorn of its own) listens on
 ``host:port`` and balances requests over the replicas (power of two choices on requests in flight).
+A replica holds at most what its inference gate admits (``max_ongoing_requests``; a replica at that
+bound rejects and Ray's router tries another), so requests wait in Ray's proxy while every replica is
+full, up to ``max_queued_requests`` (the fleet's gate capacity); beyond that the proxy answers 503 with
+Retry-After itself.
 
 Readiness (``/readyz``, ``/v2/health/ready``) holds only when this replica is ready *and* every
 replica of the deployment is: the answering replica asks the Serve controller, so a client never
@@ -42,8 +46,6 @@ REPLICA_HEADER = "x-larpose-replica"
 PROXY_READY_S = 30
 """Seconds Ray's proxy may take to answer a readiness check (Ray's default 5;
 ``RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S`` in the environment wins)."""
-LIGHT_REQUESTS = 2
-"""Requests beyond the inference gate a replica accepts at once (health checks, metrics, the model)."""
 
 
 @dataclass(frozen=True)
@@ -84,12 +86,18 @@ class ReplicaPlan:
     def deployment_options(self, settings: Settings, cpus: int) -> dict:
         """``serve.deployment`` options: replica count or autoscaling, the CPUs each replica
         reserves (its intra-op threads, or an equal share of `cpus` where those would not fit all of
-        the most replicas), requests in flight per replica and the drain time on shutdown."""
+        the most replicas), requests in flight per replica (the inference gate's capacity, so Ray never
+        hands a replica more than it admits), requests Ray's proxy holds unassigned (as many as the most
+        replicas' gates admit: every request waits there while the router picks a replica, so a smaller
+        bound drops bursts the fleet has room for), Ray's 503 beyond that, and the drain time on shutdown."""
         low, high = self.bounds
         threads = replica_threads(settings, high, cpus)
+        gate = settings.inference_concurrency + settings.max_queued
         options: dict = {
             "ray_actor_options": {"num_cpus": min(float(threads), cpus / high)},
-            "max_ongoing_requests": settings.inference_concurrency + settings.max_queued + LIGHT_REQUESTS,
+            "max_ongoing_requests": gate,
+            "max_queued_requests": gate * high,
+            "backpressure_config": {"status_code": 503, "retry_after_s": settings.retry_after_s},
             "graceful_shutdown_timeout_s": settings.shutdown_timeout_s,
         }
         if self.autoscaling:

@@ -43,31 +43,21 @@ async def test_two_replicas_answer_concurrent_clients_with_the_uvicorn_engines_p
                                                                                     sample_png):
     params = {"iterations": 2}
     answers: list[httpx.Response] = []
-    overloaded: list[httpx.Response] = []
 
     async def client() -> None:
-        # Ray's balancing is best effort (its view of a replica's load can lag), so a burst can fill one
-        # replica's gate while the other has room: the client retries a 503 `overloaded`, as the API asks.
         async with httpx.AsyncClient(base_url=ray_server, timeout=60) as http:
             for _ in range(REQUESTS_PER_CLIENT):
-                while True:
-                    answer = await http.post("/v1/localize", params=params, content=sample_png,
-                                             headers={"content-type": "image/png"})
-                    if answer.status_code != 503 or answer.json()["code"] != "overloaded":
-                        break
-                    assert answer.headers["retry-after"] == "1"
-                    overloaded.append(answer)
-                    await anyio.sleep(0.05)
-                answers.append(answer)
+                answers.append(await http.post("/v1/localize", params=params, content=sample_png,
+                                               headers={"content-type": "image/png"}))
 
     async with anyio.create_task_group() as group:
         for _ in range(CLIENTS):
             group.start_soon(client)
+    # 4 clients against 2 replicas of 3 gate slots each: Ray hands a replica no more than its gate admits, so
+    # none answers 503 `overloaded` while the other has room (as when Ray's lagging load view overfilled one),
+    # and its proxy holds up to 6 unassigned requests, so it drops none of the 4 either.
     assert [r.status_code for r in answers] == [200] * CLIENTS * REQUESTS_PER_CLIENT, \
         [r.text for r in answers if r.status_code != 200][:2]
-    # 4 clients against 2 replicas of 3 slots each: a retry after a burst now and then, not one a round (as
-    # when one replica took every request).
-    assert len(overloaded) < REQUESTS_PER_CLIENT, [r.text for r in overloaded][:2]
     replicas = {_single(r, REPLICA_HEADER) for r in answers}
     assert len(replicas) == 2, replicas  # both replicas took part
     async with running_app(make_settings(tiny_bundle)) as uvicorn_app:
@@ -139,14 +129,17 @@ async def test_readiness_waits_for_the_fleet(tiny_bundle):
 
 
 def test_replica_plan_fixed_and_autoscaling():
-    settings = make_settings(Path("unused"), threads=None)
+    settings = make_settings(Path("unused"), threads=None, max_queued=3)
     fixed = ReplicaPlan(replicas=2).deployment_options(settings, cpus=8)
     assert fixed["num_replicas"] == 2 and "autoscaling_config" not in fixed
-    assert fixed["max_ongoing_requests"] == settings.inference_concurrency + settings.max_queued + 2
+    assert fixed["max_ongoing_requests"] == settings.inference_concurrency + settings.max_queued
+    assert fixed["max_queued_requests"] == 2 * (settings.inference_concurrency + settings.max_queued)
+    assert fixed["backpressure_config"] == {"status_code": 503, "retry_after_s": settings.retry_after_s}
     assert fixed["graceful_shutdown_timeout_s"] == settings.shutdown_timeout_s
     scaled = ReplicaPlan(replicas=2, min_replicas=1, max_replicas=4, target_ongoing_requests=3).deployment_options(
         settings, cpus=8)
     assert "num_replicas" not in scaled
+    assert scaled["max_queued_requests"] == 4 * scaled["max_ongoing_requests"]  # the most replicas' gates
     assert scaled["autoscaling_config"] == {"min_replicas": 1, "max_replicas": 4, "initial_replicas": 2,
                                             "target_ongoing_requests": 3}
     # More replicas than cores: one thread each, and an equal share of the CPUs reserved, so all fit.
