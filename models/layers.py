@@ -59,6 +59,11 @@ def _with_pos(x: torch.Tensor, pos: torch.Tensor | None) -> torch.Tensor:
     return x if pos is None else x + pos
 
 
+def _first(x_bnd: torch.Tensor | None, keep: int | None) -> torch.Tensor | None:
+    """The first `keep` tokens of x (all of them for None; None stays None)."""
+    return x_bnd if keep is None or x_bnd is None else x_bnd[:, :keep]
+
+
 class TransformerEncoderLayer(nn.Module):
     """Self-attention + FFN, residuals with dropout, LayerNorm before (pre-norm) or after (post-norm) each."""
 
@@ -72,16 +77,18 @@ class TransformerEncoderLayer(nn.Module):
         self.dropout1 = nn.Dropout(dropout)
         self.dropout2 = nn.Dropout(dropout)
 
-    def forward(self, src_bnd: torch.Tensor, pos_bnd: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, src_bnd: torch.Tensor, pos_bnd: torch.Tensor | None = None,
+                keep: int | None = None) -> torch.Tensor:
+        """keep: compute only the first `keep` tokens' outputs (their attention still reads every token)."""
         x = src_bnd
         if self.norm_first:
             h = self.norm1(x)
             qk = _with_pos(h, pos_bnd)
-            x = x + self.dropout1(self.self_attn(qk, qk, h))
+            x = _first(x, keep) + self.dropout1(self.self_attn(_first(qk, keep), qk, h))
             x = x + self.dropout2(self.ffn(self.norm2(x)))
         else:
             qk = _with_pos(x, pos_bnd)
-            x = self.norm1(x + self.dropout1(self.self_attn(qk, qk, x)))
+            x = self.norm1(_first(x, keep) + self.dropout1(self.self_attn(_first(qk, keep), qk, x)))
             x = self.norm2(x + self.dropout2(self.ffn(x)))
         return x
 
@@ -108,20 +115,23 @@ class TransformerDecoderLayer(nn.Module):
         memory_bnd: torch.Tensor,
         pos_bnd: torch.Tensor | None = None,
         query_pos_bqd: torch.Tensor | None = None,
+        keep: int | None = None,
     ) -> torch.Tensor:
+        """keep: compute only the first `keep` targets' outputs (their self-attention still reads every target)."""
         x = tgt_bqd
         key = _with_pos(memory_bnd, pos_bnd)
         if self.norm_first:
             h = self.norm1(x)
             qk = _with_pos(h, query_pos_bqd)
-            x = x + self.dropout1(self.self_attn(qk, qk, h))
+            x = _first(x, keep) + self.dropout1(self.self_attn(_first(qk, keep), qk, h))
             h = self.norm2(x)
-            x = x + self.dropout2(self.cross_attn(_with_pos(h, query_pos_bqd), key, memory_bnd))
+            x = x + self.dropout2(self.cross_attn(_with_pos(h, _first(query_pos_bqd, keep)), key, memory_bnd))
             x = x + self.dropout3(self.ffn(self.norm3(x)))
         else:
             qk = _with_pos(x, query_pos_bqd)
-            x = self.norm1(x + self.dropout1(self.self_attn(qk, qk, x)))
-            x = self.norm2(x + self.dropout2(self.cross_attn(_with_pos(x, query_pos_bqd), key, memory_bnd)))
+            x = self.norm1(_first(x, keep) + self.dropout1(self.self_attn(_first(qk, keep), qk, x)))
+            x = self.norm2(x + self.dropout2(self.cross_attn(_with_pos(x, _first(query_pos_bqd, keep)), key,
+                                                              memory_bnd)))
             x = self.norm3(x + self.dropout3(self.ffn(x)))
         return x
 
@@ -139,10 +149,13 @@ class TransformerEncoder(nn.Module):
         )
         self.norm = nn.LayerNorm(d_model) if final_norm else nn.Identity()
 
-    def forward(self, src_bnd: torch.Tensor, pos_bnd: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, src_bnd: torch.Tensor, pos_bnd: torch.Tensor | None = None,
+                keep: int | None = None) -> torch.Tensor:
+        """keep: return only the first `keep` tokens, which the last layer alone computes (the rest of its
+        output would be discarded)."""
         x = src_bnd
-        for layer in self.layers:
-            x = layer(x, pos_bnd)
+        for i, layer in enumerate(self.layers):
+            x = layer(x, pos_bnd, keep if i == len(self.layers) - 1 else None)
         return self.norm(x)
 
 
@@ -160,11 +173,12 @@ class TransformerDecoder(nn.Module):
 
     def forward(
         self, tgt_bqd: torch.Tensor, memory_bnd: torch.Tensor, pos_bnd: torch.Tensor | None,
-        query_pos_bqd: torch.Tensor | None,
+        query_pos_bqd: torch.Tensor | None, keep: int | None = None,
     ) -> torch.Tensor:
+        """keep: return only the first `keep` targets, which the last layer alone computes."""
         x = tgt_bqd
-        for layer in self.layers:
-            x = layer(x, memory_bnd, pos_bnd, query_pos_bqd)
+        for i, layer in enumerate(self.layers):
+            x = layer(x, memory_bnd, pos_bnd, query_pos_bqd, keep if i == len(self.layers) - 1 else None)
         return self.norm(x)
 
 

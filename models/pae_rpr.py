@@ -2,10 +2,10 @@
 
 Tokens (B, 6, d): [t_x, t_q, z_x_img, z_q_img, z_x_pae, z_q_pae], where t_x, t_q are learned tokens, z_*_img
 the query image's latents (MS-Transformer decoder outputs of the scene) and z_*_pae the PAE latents of a pose
-(the APR estimate at inference, a reference frame's ground truth in training). A Transformer encoder runs once;
-its outputs at t_x and t_q go through LayerNorm and MLP heads d->1024 GELU->3 / ->4, giving the relative pose
-FROM the query camera TO the encoded pose: t_rel = t_pose - t_query (world frame, metres),
-R_rel = R_query^T R_pose, q_rel raw (not normalised).
+(the APR estimate at inference, a reference frame's ground truth in training). A Transformer encoder runs once
+(its last layer computes only the outputs at t_x and t_q, the only ones read); they go through LayerNorm and MLP
+heads d->1024 GELU->3 / ->4, giving the relative pose FROM the query camera TO the encoded pose:
+t_rel = t_pose - t_query (world frame, metres), R_rel = R_query^T R_pose, q_rel raw (not normalised).
 
 ``refine_step`` inverts that relative pose and applies it onto the encoded pose, giving the query pose.
 
@@ -145,14 +145,15 @@ class PAERPR(nn.Module):
             apr_offset_b3 = pose_b7[:, :3] - self.apr_head_x(z_x_img)
             x_token_bd = x_token_bd + self.offset_embed(apr_offset_b3)
         tokens_b6d = torch.cat([x_token_bd[:, None], self.rel_q_token[None].expand(b, -1, -1), latents_b4d], dim=1)
+        # Only the two relative-pose tokens are read: the last layer computes only their outputs.
         if memory is None:
-            out_b6d = self.ln(self.encoder(tokens_b6d))
+            out_b2d = self.ln(self.encoder(tokens_b6d, keep=2))
         else:
-            out_b6d = self.ln(self.encoder(tokens_b6d, memory, None, None))
-        t_rel_b3 = self.rel_regressor_x(out_b6d[:, 0])
+            out_b2d = self.ln(self.encoder(tokens_b6d, memory, None, None, keep=2))
+        t_rel_b3 = self.rel_regressor_x(out_b2d[:, 0])
         if self.config.translation_residual:
-            t_rel_b3 = torch.sigmoid(self.offset_gate(out_b6d[:, 0])) * apr_offset_b3 + t_rel_b3
-        return torch.cat([t_rel_b3, self.rel_regressor_q(out_b6d[:, 1])], dim=-1)
+            t_rel_b3 = torch.sigmoid(self.offset_gate(out_b2d[:, 0])) * apr_offset_b3 + t_rel_b3
+        return torch.cat([t_rel_b3, self.rel_regressor_q(out_b2d[:, 1])], dim=-1)
 
     def refine_step_with_relative(
         self, z_x_img: torch.Tensor, z_q_img: torch.Tensor, pose_b7: torch.Tensor, scene_b: torch.Tensor,

@@ -8,7 +8,9 @@ from torch import nn  # noqa: E402
 from models.layers import (  # noqa: E402
     PoseRegressor,
     PositionEmbeddingLearned,
+    TransformerDecoder,
     TransformerDecoderLayer,
+    TransformerEncoder,
     TransformerEncoderLayer,
 )
 
@@ -56,6 +58,25 @@ def test_decoder_layer_equals_torch_layer(norm_first):
     tgt, memory = torch.randn(2, 3, D), torch.randn(2, 7, D)
     with torch.no_grad():
         torch.testing.assert_close(ours(tgt, memory), stock(tgt, memory), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("norm_first", [False, True])
+def test_keep_computes_the_first_tokens_of_the_full_stack(norm_first):
+    """``keep=k``: the stacks' outputs are the full computation's first k tokens, with positions on; the
+    layers before the last still update every token (so their outputs reach the kept ones)."""
+    torch.manual_seed(0)
+    encoder = TransformerEncoder(D, H, 2, FFN, dropout=0.0, norm_first=norm_first, final_norm=True).eval()
+    decoder = TransformerDecoder(D, H, 2, FFN, dropout=0.0, norm_first=norm_first).eval()
+    x, pos, memory, memory_pos = torch.randn(3, 6, D), torch.randn(3, 6, D), torch.randn(3, 9, D), torch.randn(3, 9, D)
+    with torch.no_grad():
+        kept = encoder(x, pos, keep=2)
+        assert kept.shape == (3, 2, D)
+        torch.testing.assert_close(kept, encoder(x, pos)[:, :2], atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(decoder(x, memory, memory_pos, pos, keep=2),
+                                   decoder(x, memory, memory_pos, pos)[:, :2], atol=1e-6, rtol=1e-5)
+        moved = x.clone()
+        moved[:, 5] += torch.randn(D)  # a token that is not kept still shapes the kept outputs
+        assert not torch.allclose(encoder(moved, pos, keep=2), kept)
 
 
 def test_positions_go_to_queries_and_keys_not_values():
