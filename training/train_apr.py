@@ -76,9 +76,10 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
         return model.decode(model.encode_maps(batch), scenes[rows])
 
     def step(rows: np.ndarray, epoch: int) -> dict[str, torch.Tensor]:
-        out = forward(rows, epoch)
-        pose_loss, l_x, l_q = loss(out.pose, poses[rows])
-        nll = scene_nll_loss(out.scene_logp, scenes[rows])
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=stage.precision == "bfloat16"):
+            out = forward(rows, epoch)
+        pose_loss, l_x, l_q = loss(out.pose.float(), poses[rows])
+        nll = scene_nll_loss(out.scene_logp.float(), scenes[rows])
         return {"loss": pose_loss + stage.scene_loss_weight * nll, "pose_loss": pose_loss, "l_x": l_x, "l_q": l_q,
                 "scene_nll": nll}
 

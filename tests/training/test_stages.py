@@ -171,6 +171,20 @@ def test_pae_reading_of_the_reference_code_trains_on_apr_estimates(smoke_run, ti
     assert ckpt["train_config"]["stage"]["pae_input"] == "apr_estimate"
 
 
+def test_apr_trains_under_bfloat16_autocast_into_float32_weights(smoke_run, tiny_dataset, tmp_path):
+    """``precision="bfloat16"``: the same seed and batches as the float32 smoke APR, but the forward's products
+    in bfloat16, so the weights come out float32, near the float32 run's and not equal to them."""
+    run = _run_with_parents(smoke_run, tmp_path)
+    ckpt = load_checkpoint(train_apr.main(_variant(apr={"precision": "bfloat16"}), tiny_dataset, run), "apr")
+    history = ckpt["metrics"]["train_history"]
+    assert history[-1]["loss"] < history[0]["loss"] and ckpt["train_config"]["stage"]["precision"] == "bfloat16"
+    reference = load_checkpoint(smoke_run / "apr.pt", "apr")["state_dict"]
+    trained = [k for k, v in ckpt["state_dict"].items() if v.is_floating_point() and not torch.equal(v, reference[k])]
+    assert trained and all(ckpt["state_dict"][k].dtype == torch.float32 for k in trained)
+    first = reference[trained[0]]
+    assert (ckpt["state_dict"][trained[0]] - first).abs().max() < 0.1 * first.abs().max() + 1e-3
+
+
 def test_rpr_paper_mode_fine_tunes_its_own_visual_encoder_on_perturbed_pairs(smoke_run, tiny_dataset, tmp_path):
     from training import train_rpr
 
