@@ -8,7 +8,8 @@ Every frame of the split goes through the service's ``Localizer`` (the image dec
 PNG, the bundle's own preprocessing, the scene classified by the APR, N refinements, N = the
 manifest's default). Errors against the ground truth come from ``larpose.metrics``, per method in
 the naming of ``training.evaluate.score`` ("apr", "refined_1", ...), so the figures line up with
-the run's torch evaluation. ``latency_ms`` is ``Localizer.localize``'s own per-stage timing over
+the run's torch evaluation; a bundle with reference views adds "matched" (the answered pose after
+matching, ``larpose.matching``) with the fraction of frames whose PnP pose was taken. ``latency_ms`` is ``Localizer.localize``'s own per-stage timing over
 the frames (one run each, after a warm-up), not a load test: see ``larpose bench`` for that.
 With ``--compare``, the other bundle is measured the same way and the per-frame distance between
 the two bundles' estimates is reported. Prints a summary and writes JSON; asserts nothing.
@@ -49,12 +50,17 @@ def _pose(pose) -> list[float]:
 
 def localize_split(localizer: Localizer, data_dir: Path, split: str, iterations: int,
                    warmup: int = 3) -> tuple[dict[str, np.ndarray], dict[str, list[float]]]:
-    """({"apr": (N, 7), "refined_1": ..., "scene": (N,)}, {stage: [ms per frame]}) over the split."""
+    """({"apr": (N, 7), "refined_1": ..., "scene": (N,)}, {stage: [ms per frame]}) over the split; with
+    reference views also "matched" (the answered pose: PnP's where it was taken, else the last
+    refinement's) and "match_accepted" (N,) bool."""
     labels = load_split(data_dir, split)
     localizer.warm_up(warmup, iterations)
     names = ["apr"] + [f"refined_{k}" for k in range(1, iterations + 1)]
+    if localizer.matcher is not None:
+        names.append("matched")
     poses: dict[str, list[list[float]]] = {name: [] for name in names}
-    scenes, timings = [], {"preprocess": [], "apr": [], "refine_sum": [], "total": []}
+    scenes, accepted = [], []
+    timings: dict[str, list[float]] = {"preprocess": [], "apr": [], "refine_sum": [], "total": []}
     for path in tqdm(labels.img_path, desc=f"localize {split}", unit="frame", leave=False):
         with Image.open(data_dir / path) as image:
             result = localizer.localize(image.convert("RGB"), iterations, trace=True)
@@ -66,8 +72,14 @@ def localize_split(localizer: Localizer, data_dir: Path, split: str, iterations:
         for stage, value in (("preprocess", t.preprocess_ms), ("apr", t.apr_ms), ("refine_sum", sum(t.refine_ms)),
                              ("total", t.total_ms)):
             timings[stage].append(value)
+        if result.match is not None:
+            poses["matched"].append(_pose(result.pose))
+            accepted.append(result.match.pose is not None)
+            timings.setdefault("match", []).append(t.match_ms)
     out = {name: np.asarray(v, dtype=np.float64) for name, v in poses.items()}
     out["scene"] = np.asarray(scenes, dtype=np.int64)
+    if accepted:
+        out["match_accepted"] = np.asarray(accepted)
     return out, timings
 
 
@@ -89,11 +101,13 @@ def evaluate_bundle(bundle_dir: str | Path, data_dir: str | Path, split: str = "
                                                               estimates["scene"])
     methods = {}
     for name, pose in (estimates | baselines).items():
-        if name == "scene":
+        if name in ("scene", "match_accepted"):
             continue
         pos, rot = pose_errors(pose[:, :3], pose[:, 3:], labels.t, labels.q)
         methods[name] = summarize_by_scene(labels.scene, pos, rot, scene_order=scene_list.names)
         methods[name]["scene_accuracy"] = float(np.mean(estimates["scene"] == truth))
+    if "match_accepted" in estimates:
+        methods["matched"]["accepted_fraction"] = float(np.mean(estimates["match_accepted"]))
     return {
         "bundle": {"dir": str(bundle_dir), "bundle_id": manifest.bundle_id, "quantized": manifest.quantized,
                    "graph_bytes": {n: (bundle_dir / g.file).stat().st_size for n, g in manifest.graphs.items()},
@@ -139,7 +153,7 @@ def deviation(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, d
     """Per method, the median and max distance between two bundles' estimates of the same frames."""
     out = {}
     for name in a:
-        if name == "scene" or name not in b:
+        if name in ("scene", "match_accepted") or name not in b:
             continue
         pos, rot = pose_errors(b[name][:, :3], b[name][:, 3:], a[name][:, :3], a[name][:, 3:])
         out[name] = {"median_position_m": float(np.median(pos)), "max_position_m": float(pos.max()),

@@ -17,6 +17,11 @@ shared with other work, load then falls on each alike and their ratios hold.
    ``export.quantize.quantize_bundle`` writes of a float32 bundle).
 5. Eager PyTorch against the float32 onnxruntime pipeline (``bench.eager``), when a training run
    is given; each engine at its faster thread count of 1 and the service's.
+6. Matching against the bundle's reference views (``larpose.matching``), when it has them: the
+   Localizer with and without it over the sample images, interleaved, and how often PnP was taken.
+
+Sections 1-5 time the graphs alone (``Localizer(use_references=False)``, HTTP requests with
+``match=false``), what the targets and eager torch compare; section 6 adds the matching stage.
 
 ``derived`` holds the ratios the targets (``bench.targets``) are judged on; ``bench.report``
 writes bench.json, bench.md and the plots. Nothing is typed in: every number comes from this run.
@@ -26,6 +31,7 @@ from __future__ import annotations
 
 import importlib.util
 import io
+import itertools
 import logging
 import tempfile
 import time
@@ -248,7 +254,7 @@ class Loaded:
 
     @classmethod
     def of(cls, bundle_dir: Path, manifest: BundleManifest, threads: int) -> Loaded:
-        return cls(bundle_dir, manifest, Localizer(bundle_dir, manifest, threads),
+        return cls(bundle_dir, manifest, Localizer(bundle_dir, manifest, threads, use_references=False),
                    GraphSessions(bundle_dir, manifest, threads))
 
 
@@ -378,6 +384,33 @@ def _eager(run_dir: Path | None, fp32: Loaded | None, served: Loaded, image: Ima
         "parity_max_abs": {"encode_once": _max_abs(eager.localize(image, n, t_torch)[0], ort_pose),
                            "naive": _max_abs(eager.naive(image, n, t_torch)[0], ort_pose)},
     }
+
+
+def _matching(served: Loaded, samples: list[tuple[str, Image.Image]], iterations: int,
+              config: BenchConfig) -> dict[str, Any]:
+    """The Localizer with the bundle's reference views against the graphs alone (served), both at
+    `iterations`, cycling over the sample images, interleaved; the samples' errors with matching."""
+    if served.manifest.reference_views is None:
+        return {"status": "skipped", "note": "the bundle has no reference views"}
+    matched = Localizer(served.bundle_dir, served.manifest, served.localizer.threads)
+
+    def cycling(localizer: Localizer):
+        turn = itertools.count()
+        return lambda: localizer_timings(localizer, samples[next(turn) % len(samples)][1], iterations)
+
+    cases = time_interleaved([Bench("graphs", iterations, cycling(served.localizer)),
+                              Bench("matched", iterations, cycling(matched))],
+                             repeats=config.repeats, warmup=config.warmup, desc="matching", progress=config.progress)
+    per_sample = []
+    for (name, image), truth in zip(samples, served.manifest.samples):
+        result = matched.localize(image, iterations)
+        pose = _pose_vector(result.pose)
+        per_sample.append({"image": name, "accepted": result.match.pose is not None, "inliers": result.match.inliers,
+                           "position_error_m": float(position_error_m(pose[:3], np.array(truth.t))),
+                           "orientation_error_deg": float(orientation_error_deg(pose[3:], np.array(truth.q)))})
+    return {"iterations": iterations, "cases": [asdict(c) for c in cases], "samples": per_sample,
+            "reference_views": served.manifest.reference_views.file,
+            "reference_views_bytes": (served.bundle_dir / served.manifest.reference_views.file).stat().st_size}
 
 
 def _find(cases: list[dict[str, Any]], iterations: int) -> dict[str, Any]:
@@ -513,6 +546,8 @@ def main(config: BenchConfig, bundle_dir: str | Path, out_dir: str | Path, run_d
                                          manifest.samples, config)
         log.info("bench: eager PyTorch")
         results["eager"] = _eager(None if run_dir is None else Path(run_dir), fp32, served, image, threads, config)
+    log.info("bench: matching against the reference views")
+    results["matching"] = _matching(served, samples, manifest.default_iterations, config)
     results["machine"]["load_average_end"] = load_average()
     results["elapsed_s"] = time.perf_counter() - started
     results["derived"] = derive(results)

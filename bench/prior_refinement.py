@@ -9,7 +9,9 @@ without replacement (seeded), or, without ``--data``, the bundle's own sample im
 ground-truth pose is moved by exactly d metres in a uniformly random direction and turned by
 exactly a degrees about a uniformly random axis (``larpose.pose.perturb_pose``), for each
 (d, a) of 0.1/0.3/0.5 m x 5/10/20 deg, and refined 1..3 times from there by the service's
-``Localizer`` (``prior_poses``) with the true scene requested, so the APR plays no part.
+``Localizer`` (``prior_poses``) with the true scene requested, so the APR plays no part; with
+reference views in the bundle, "matched" is the answered pose (PnP from the third step's pose
+where it was taken).
 
 Confidence: from the APR start (scene classified, as a client without a prior gets it) after the
 bundle's default iterations, the final error of frames flagged ``converged`` against the rest, and
@@ -82,8 +84,9 @@ def _vector(result: LocalizationResult, iteration: int) -> list[float]:
 
 
 def run_batches(localizer: Localizer, images: list[np.ndarray], scenes: list[str] | None, iterations: int,
-                priors: np.ndarray | None) -> list[LocalizationResult]:
-    """Every frame through ``localize_batch`` in batches of frames of one scene (or all, classified)."""
+                priors: np.ndarray | None, match: bool | None = None) -> list[LocalizationResult]:
+    """Every frame through ``localize_batch`` in batches of frames of one scene (or all, classified);
+    `match` as ``localize_batch``'s (None: whenever the bundle has reference views)."""
     results: list[LocalizationResult | None] = [None] * len(images)
     groups = {None: list(range(len(images)))} if scenes is None else {
         name: [i for i, s in enumerate(scenes) if s == name] for name in dict.fromkeys(scenes)}
@@ -91,7 +94,8 @@ def run_batches(localizer: Localizer, images: list[np.ndarray], scenes: list[str
         for start in range(0, len(members), BATCH):
             rows = members[start:start + BATCH]
             out = localizer.localize_batch([images[i] for i in rows], iterations, scene=scene,
-                                           prior_poses=None if priors is None else priors[rows], trace=True)
+                                           prior_poses=None if priors is None else priors[rows], trace=True,
+                                           match=match)
             for i, result in zip(rows, out):
                 results[i] = result
     return results
@@ -111,6 +115,10 @@ def prior_table(localizer: Localizer, images, truth, scenes, rng) -> list[dict[s
             row = {"distance_m": distance_m, "angle_deg": angle_deg, "start": _medians(priors, truth)}
             for k in (1, ITERATIONS):
                 row[f"refined_{k}"] = _medians(np.array([_vector(r, k) for r in results]), truth)
+            if localizer.matcher is not None:
+                row["matched"] = _medians(np.array([[*r.pose.position_m, *r.pose.quaternion_wxyz] for r in results]),
+                                          truth)
+                row["matched"]["accepted_fraction"] = float(np.mean([r.match.pose is not None for r in results]))
             rows.append(row)
             print(f"prior {distance_m:.1f} m / {angle_deg:4.1f} deg: " + "; ".join(
                 f"{name} {m['position_m']:.3f} m / {m['orientation_deg']:.2f} deg"
@@ -130,7 +138,7 @@ def _split_by(flag: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> dict[str, A
 
 def confidence(localizer: Localizer, images, truth, rng) -> dict[str, Any]:
     iterations = localizer.manifest.default_iterations
-    results = run_batches(localizer, images, None, iterations, None)
+    results = run_batches(localizer, images, None, iterations, None, match=False)
     final = np.array([_vector(r, iterations) for r in results])
     pos, rot = pose_errors(final[:, :3], final[:, 3:], truth[:, :3], truth[:, 3:])
     step_m = np.array([r.last_step_m for r in results])
@@ -141,7 +149,7 @@ def confidence(localizer: Localizer, images, truth, rng) -> dict[str, Any]:
     for _ in range(SPREAD_STARTS - 1):
         starts = perturb_pose(apr, *SPREAD_OFFSET, rng)
         runs.append(np.array([_vector(r, iterations)
-                              for r in run_batches(localizer, images, None, iterations, starts)]))
+                              for r in run_batches(localizer, images, None, iterations, starts, match=False)]))
     spread = [pose_errors(run[:, :3], run[:, 3:], final[:, :3], final[:, 3:]) for run in runs[1:]]
     spread_m = np.mean([s[0] for s in spread], axis=0)
     spread_deg = np.mean([s[1] for s in spread], axis=0)

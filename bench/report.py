@@ -304,6 +304,25 @@ def _eager(results: Results) -> list[str]:
                "exported from") + ".", ""]
 
 
+def _matching(results: Results) -> list[str]:
+    m = results.get("matching", {"status": "skipped", "note": "not measured (a report of an earlier run)"})
+    lines = ["## Matching against the reference views", ""]
+    if "cases" not in m:
+        return [*lines, f"Skipped: {m['note']}.", ""]
+    graphs, matched = (next(c for c in m["cases"] if c["pipeline"] == name) for name in ("graphs", "matched"))
+    samples = m["samples"]
+    taken = [s for s in samples if s["accepted"]]
+    rows = [[s["image"], "yes" if s["accepted"] else "no", str(s["inliers"]), _f(s["position_error_m"], 3),
+             _f(s["orientation_error_deg"])] for s in samples]
+    return [*lines, f"`{m['reference_views']}` ({_mb(m['reference_views_bytes'])} MB). The Localizer with and "
+                    f"without matching, {m['iterations']} iterations, cycling over the {len(samples)} sample images, "
+                    f"{graphs['repeats']} interleaved rounds: p50 end to end {_f(_p(graphs, 'total'))} ms without, "
+                    f"{_f(_p(matched, 'total'))} ms with (the match stage {_f(_p(matched, 'match'))} ms p50, "
+                    f"{_f(_p(matched, 'match', 'p90_ms'))} ms p90). PnP taken for {len(taken)} of {len(samples)} "
+                    "samples:", "",
+            *_table(["sample", "taken", "inliers", "position error m", "orientation error deg"], rows)]
+
+
 def _plots_section(written: list[str]) -> list[str]:
     if not written:
         return ["## Plots", "", "matplotlib is not installed (the synth extra): no plots.", ""]
@@ -320,7 +339,8 @@ def render_markdown(results: Results, plots: list[str]) -> str:
         "All figures are from this one run; latencies are wall-clock milliseconds.", "",
     ]
     sections = [_targets(results), _machine(results), _in_process(results), _paper(results), _batch(results),
-                _threads(results), _http(results), _memory(results), _int8(results), _eager(results), _plots_section(plots)]
+                _threads(results), _http(results), _memory(results), _int8(results), _eager(results), _matching(results),
+                _plots_section(plots)]
     return "\n".join(head + [line for section in sections for line in section])
 
 

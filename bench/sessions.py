@@ -27,12 +27,14 @@ from service.pipeline import Localizer
 
 
 def localizer_timings(localizer: Localizer, image: Image.Image, iterations: int) -> RunTimings:
-    """One ``localize`` call as per-stage milliseconds (preprocess through the last iteration)."""
+    """One ``localize`` call as per-stage milliseconds (preprocess through the last stage)."""
     t = localizer.localize(image, iterations).timings
     out: RunTimings = {"preprocess": t.preprocess_ms, "apr": t.apr_ms, "refine_step": list(t.refine_ms),
                        "iteration": iteration_costs(t.refine_ms, t.image_encode_ms), "total": t.total_ms}
     if t.image_encode_ms is not None:
         out["image_encode"] = t.image_encode_ms
+    if t.match_ms is not None:
+        out["match"] = t.match_ms
     return out
 
 

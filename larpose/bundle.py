@@ -15,6 +15,7 @@ lists and a few sample images::
                            (N = ``BundleManifest.unrolled_iterations``, the static dimension 1)
     samples/*.png          test-split images, ground truth in ``manifest.samples``
     scene_map.json         (optional) the scenes' top-down maps, ``larpose.scene_map``
+    reference_views.npz    (optional) keyframes with SIFT features and world points, ``larpose.matching``
 
 With ``visual_encoder == "tokens"`` the APR also outputs ``memory`` [batch,M,D] (its image
 tokens) and refine_step (and refine_unrolled) take it as a fifth input: computed once per image,
@@ -251,6 +252,9 @@ class BundleManifest(_Strict):
     scene_map: FileSpec | None = Field(
         default=None, description="the scenes' top-down maps (larpose.scene_map.SceneMap), if the bundle has them"
     )
+    reference_views: FileSpec | None = Field(
+        default=None, description="keyframes matched to refine by PnP (larpose.matching.ReferenceViews), if any"
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> BundleManifest:
@@ -302,20 +306,24 @@ class BundleManifest(_Strict):
             raise ValueError(f"unknown scene {name!r}; known: {', '.join(self.scenes)}") from None
 
     def checksummed_files(self) -> list[FileSpec]:
-        """Every file with a sha256 in the manifest: graphs, their external-data files, the scene map."""
+        """Every file with a sha256 in the manifest: graphs, their external-data files, the scene map and
+        the reference views."""
         files: list[FileSpec] = []
         for graph in self.graphs.values():
             files.append(FileSpec(file=graph.file, sha256=graph.sha256))
             files.extend(graph.data_files)
-        return files + ([self.scene_map] if self.scene_map is not None else [])
+        return files + self._assets()
+
+    def _assets(self) -> list[FileSpec]:
+        return [spec for spec in (self.scene_map, self.reference_views) if spec is not None]
 
     def files(self) -> list[str]:
-        """Every bundle-relative file the manifest lists (graphs, data files, scene map, samples)."""
+        """Every bundle-relative file the manifest lists (graphs, data files, assets, samples)."""
         return [f.file for f in self.checksummed_files()] + [s.file for s in self.samples]
 
     def asset_files(self) -> list[str]:
-        """The bundle-relative files besides the graphs: the sample images and the scene map."""
-        return [s.file for s in self.samples] + ([self.scene_map.file] if self.scene_map is not None else [])
+        """The bundle-relative files besides the graphs: the sample images, the scene map, the reference views."""
+        return [s.file for s in self.samples] + [spec.file for spec in self._assets()]
 
 
 def bundle_id_for(graphs: dict[str, GraphSpec]) -> str:

@@ -165,6 +165,22 @@ async def resolve_prior_pose(
     return None if prior_pose is None else parse_prior_pose(prior_pose)
 
 
+async def resolve_match(
+    service: ServiceDep,
+    match: Annotated[
+        bool | None,
+        Query(description="refine by matching against the bundle's reference views (SIFT + PnP); default: "
+              "whenever the bundle has them (GET /v1/model: reference_views)"),
+    ] = None,
+) -> bool | None:
+    """The requested matching switch; 422 no_reference_views when it is true and the bundle has none."""
+    if match and service.localizer.matcher is None:
+        raise ProblemError("no_reference_views", "match=true, but the bundle has no reference views; "
+                           "add them with `larpose data references`")
+    return match
+
+
 IterationsParam = Annotated[int, Depends(resolve_iterations)]
+MatchParam = Annotated[bool | None, Depends(resolve_match)]
 PriorPoseParam = Annotated[np.ndarray | None, Depends(resolve_prior_pose)]
 SceneParam = Annotated[str | None, Depends(resolve_scene)]

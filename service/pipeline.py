@@ -11,6 +11,10 @@ fixed per-call cost of onnxruntime is paid once per K steps. Every step's pose i
 the steps of one call share its time evenly in ``StageTimings.refine_ms``. The size of the last step (how far it moved the
 pose) is reported with a ``converged`` flag by a ``ConvergenceRule``.
 
+A bundle with reference views (``larpose.matching``) then matches each image against the keyframes
+nearest to the refined pose and, when PnP finds enough inliers, answers that pose instead
+(``match``; requests may turn it off).
+
 One session per graph, created once, after any worker fork, with ``larpose.sessions``' options
 (intra-op threads = the caller's count; Settings: physical cores // workers - 1, at least 1).
 The batch dimension is dynamic (a batch of B images runs each graph once with B rows); the
@@ -34,6 +38,7 @@ from PIL import Image
 
 from larpose.bundle import MEMORY, REFINE_UNROLLED, BundleManifest, GraphSpec, graph_io, load_manifest
 from larpose.errors import BundleError
+from larpose.matching import Matcher, MatchResult, load_reference_views
 from larpose.pose import normalize_pose, orientation_error_deg, position_error_m
 from larpose.preprocess import preprocess_image
 from larpose.sessions import cpu_session
@@ -73,8 +78,10 @@ class StageTimings:
     """Only in "paper" mode, and only when at least one iteration runs."""
     refine_ms: list[float] = field(default_factory=list)
     """One entry per iteration; iterations run in one refine_unrolled call share its time evenly."""
+    match_ms: float | None = None
+    """Matching against the reference views and PnP, for the whole batch; None when not run."""
     total_ms: float = 0.0
-    """From the start of preprocessing to the end of the last iteration."""
+    """From the start of preprocessing to the end of the last stage."""
 
 
 @dataclass(frozen=True)
@@ -91,7 +98,8 @@ class ConvergenceRule:
 @dataclass
 class LocalizationResult:
     pose: Pose
-    """Final pose: after `iterations` refinement steps from the start pose (the start itself when 0)."""
+    """Final pose: the PnP pose when matching succeeded, else the start pose after `iterations`
+    refinement steps (the start itself when 0)."""
     apr_pose: Pose
     start: str
     """'apr' (refinement started from the APR pose) or 'prior' (from the caller's prior pose)."""
@@ -111,6 +119,8 @@ class LocalizationResult:
     trace: list[RefineStep] | None
     timings: StageTimings
     """Of the whole pass; a batch's results share it."""
+    match: MatchResult | None = None
+    """Matching against the reference views, when it ran (its pose is `pose` when not None)."""
 
 
 def _check_signature(path: Path, name: str, spec: GraphSpec, session: ort.InferenceSession,
@@ -146,7 +156,8 @@ class Localizer:
     """A bundle's graphs loaded into onnxruntime sessions; `localize_batch` runs B images at once."""
 
     def __init__(self, bundle_dir: str | Path, manifest: BundleManifest, threads: int,
-                 convergence: ConvergenceRule = ConvergenceRule(), use_unrolled: bool = True):
+                 convergence: ConvergenceRule = ConvergenceRule(), use_unrolled: bool = True,
+                 use_references: bool = True):
         self.bundle_dir = Path(bundle_dir)
         self.use_unrolled = use_unrolled
         """Whether refinement uses the bundle's refine_unrolled graph (when it has one); False runs
@@ -156,6 +167,10 @@ class Localizer:
         self.threads = threads
         self.convergence = convergence
         self.bundle_bytes = sum((self.bundle_dir / f).stat().st_size for f in manifest.files())
+        references = load_reference_views(self.bundle_dir, manifest.reference_views) if use_references else None
+        self.matcher = None if references is None else Matcher(references)
+        """Refinement by matching, when the bundle has reference views and `use_references` (False: the
+        graphs alone, what the benchmark compares with eager torch)."""
         self._sessions: dict[str, ort.InferenceSession] = {}
         for name, spec in manifest.graphs.items():
             if name == REFINE_UNROLLED and not use_unrolled:
@@ -185,10 +200,12 @@ class Localizer:
         scene: str | None = None,
         prior_pose: np.ndarray | None = None,
         trace: bool = False,
+        match: bool | None = None,
     ) -> LocalizationResult:
         """Pose of the camera that took `image`: ``localize_batch`` of one image."""
         priors = None if prior_pose is None else np.asarray(prior_pose)[None]
-        return self.localize_batch([image], iterations, scene=scene, prior_poses=priors, trace=trace)[0]
+        return self.localize_batch([image], iterations, scene=scene, prior_poses=priors, trace=trace,
+                                   match=match)[0]
 
     def localize_batch(
         self,
@@ -197,6 +214,7 @@ class Localizer:
         scene: str | None = None,
         prior_poses: np.ndarray | None = None,
         trace: bool = False,
+        match: bool | None = None,
     ) -> list[LocalizationResult]:
         """Poses of the cameras that took `images` (8-bit RGB, PIL or uint8 (H, W, 3) arrays), in one
         batched pass through each graph.
@@ -206,7 +224,11 @@ class Localizer:
         `prior_poses`: (B, 7) camera-to-world poses [t (m, world frame), q (w first)] to refine from
         instead of the APR's estimates; quaternions are normalised (ValueError if non-finite or zero).
         `trace`: keep every iteration's pose and relative pose.
+        `match`: refine by matching against the reference views; None = when the bundle has them
+        (ValueError when True and it has none).
         """
+        if match and self.matcher is None:
+            raise ValueError("the bundle has no reference views to match against")
         if not 0 <= iterations <= self.manifest.max_iterations:
             raise ValueError(f"iterations must be in [0, {self.manifest.max_iterations}], got {iterations}")
         if not images:
@@ -263,6 +285,15 @@ class Localizer:
                 done += len(poses)
             last_step_m = position_error_m(pose_b7[:, :3], input_b7[:, :3])
             last_step_deg = orientation_error_deg(pose_b7[:, 3:], input_b7[:, 3:])
+        matches: list[MatchResult | None] = [None] * batch
+        if self.matcher is not None and match is not False:
+            match_start = time.perf_counter()
+            pose_b7 = pose_b7.copy()
+            for i in rows:
+                matches[i] = self.matcher.refine(pil_images[i], int(scene_ids[i]), pose_b7[i])
+                if matches[i].pose is not None:
+                    pose_b7[i] = matches[i].pose
+            timings.match_ms = (time.perf_counter() - match_start) * 1e3
         timings.total_ms = (time.perf_counter() - start) * 1e3
         results = []
         for i in rows:
@@ -283,6 +314,7 @@ class Localizer:
                 converged=None if step_m is None else self.convergence.converged(step_m, step_deg),
                 trace=steps[i] if trace else None,
                 timings=timings,
+                match=matches[i],
             ))
         return results
 

@@ -50,6 +50,7 @@ CODES: dict[str, tuple[int, str]] = {
     "iterations_out_of_range": (422, "Iterations out of range"),
     "unknown_scene": (422, "Unknown scene"),
     "invalid_prior_pose": (422, "Invalid prior pose"),
+    "no_reference_views": (422, "The bundle has no reference views to match against"),
     "overloaded": (503, "Server busy"),
     "benchmark_busy": (503, "A benchmark is already running"),
     "not_ready": (503, "Not ready"),

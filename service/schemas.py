@@ -12,6 +12,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from larpose.bundle import BundleManifest
+from larpose.matching import MatchResult
 from service.pipeline import ConvergenceRule, LocalizationResult, Pose, RefineStep
 from service.telemetry import MemoryUsage
 
@@ -92,6 +93,21 @@ class TraceStepOut(_Out):
         )
 
 
+class MatchOut(_Out):
+    """Refinement by matching against the bundle's reference views (larpose.matching)."""
+
+    accepted: bool = Field(description="whether the PnP pose was taken as `pose` (enough RANSAC inliers)")
+    correspondences: int = Field(ge=0, description="2D-3D matches that passed the ratio test")
+    inliers: int = Field(ge=0, description="RANSAC inliers of the PnP pose")
+    views: list[int] = Field(description="ids of the keyframes matched, nearest to the refined pose first")
+    reason: str | None = Field(description="why the pose was not taken; null when accepted")
+
+    @classmethod
+    def of(cls, match: MatchResult) -> MatchOut:
+        return cls(accepted=match.pose is not None, correspondences=match.correspondences, inliers=match.inliers,
+                   views=list(match.views), reason=match.reason)
+
+
 class TimingOut(_Out):
     decode_ms: float = Field(ge=0, description="image decoding (Pillow), ms")
     preprocess_ms: float = Field(ge=0, description="resize, crop, normalise, ms")
@@ -100,6 +116,7 @@ class TimingOut(_Out):
         description="the separate image encoder ('paper' bundles, when refining), ms; null otherwise"
     )
     refine_ms: list[float] = Field(description="one refine_step graph run per iteration, ms")
+    match_ms: float | None = Field(description="matching against the reference views and PnP, ms; null when not run")
     total_ms: float = Field(ge=0, description="decode through the last iteration, ms (excludes HTTP I/O)")
 
 
@@ -117,7 +134,8 @@ class LocalizeResponse(_Out):
     request_id: str = Field(description="the X-Request-ID sent, or a generated one")
     bundle_id: str = Field(description="id of the model bundle that answered")
     iterations: int = Field(ge=0, description="refinement iterations run")
-    pose: PoseOut = Field(description="final pose: the start pose (see `start`) refined `iterations` times")
+    pose: PoseOut = Field(description="final pose: the PnP pose when `match` was accepted, else the start pose "
+                          "(see `start`) refined `iterations` times")
     apr_pose: PoseOut = Field(description="the APR's estimate for the scene used (whatever the start)")
     start: Literal["apr", "prior"] = Field(
         description="where the refinement started: 'apr' (the APR's estimate) or 'prior' (the `prior_pose` sent)"
@@ -125,6 +143,7 @@ class LocalizeResponse(_Out):
     scene: SceneOut
     convergence: ConvergenceOut
     trace: list[TraceStepOut] | None = Field(description="every iteration, when `trace=true`; else null")
+    match: MatchOut | None = Field(description="matching against the reference views; null when it did not run")
     timing_ms: TimingOut
     memory: MemoryOut
 
@@ -145,8 +164,9 @@ class LocalizeResponse(_Out):
                            source=result.scene_source),
             convergence=ConvergenceOut.of(result, rule),
             trace=[TraceStepOut.of(i + 1, s) for i, s in enumerate(result.trace or [])] if trace else None,
+            match=None if result.match is None else MatchOut.of(result.match),
             timing_ms=TimingOut(decode_ms=decode_ms, preprocess_ms=t.preprocess_ms, apr_ms=t.apr_ms,
-                                image_encode_ms=t.image_encode_ms, refine_ms=list(t.refine_ms),
+                                image_encode_ms=t.image_encode_ms, refine_ms=list(t.refine_ms), match_ms=t.match_ms,
                                 total_ms=decode_ms + t.total_ms),
             memory=MemoryOut.of(memory),
         )

@@ -88,6 +88,8 @@ class ServiceMetrics:
             stage.labels("image_encode").observe(timings.image_encode_ms / 1e3)
         for step_ms in timings.refine_ms:
             stage.labels("refine").observe(step_ms / 1e3)
+        if timings.match_ms is not None:
+            stage.labels("match").observe(timings.match_ms / 1e3)
         stage.labels("total").observe((decode_ms + timings.total_ms) / 1e3)
 
 

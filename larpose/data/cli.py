@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from larpose.matching import KeyframeConfig
 from larpose.synth.plan import SPLIT_ORDER, SynthConfig
 
 
@@ -86,6 +87,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     scene_map.add_argument("--overwrite", action="store_true", help="replace the bundle's scene map")
     scene_map.set_defaults(handler=_map)
 
+    references = sub.add_parser(
+        "references",
+        help="add reference views (keyframes of DATASET_DIR's training split: SIFT features lifted by depth) to an "
+        "existing model bundle, for refinement by matching",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    references.add_argument("dataset_dir", type=Path, help="indexed dataset with depth PNGs and intrinsics.json")
+    references.add_argument("--bundle", type=Path, required=True, help="bundle folder to add reference_views.npz to")
+    keyframes = KeyframeConfig()
+    references.add_argument("--spacing-m", type=float, default=keyframes.spacing_m,
+                            help="a frame within this distance and --spacing-deg of a keyframe is skipped")
+    references.add_argument("--spacing-deg", type=float, default=keyframes.spacing_deg)
+    references.add_argument("--features", type=int, default=keyframes.features, help="SIFT keypoints per keyframe")
+    references.add_argument("--overwrite", action="store_true", help="replace the bundle's reference views")
+    references.set_defaults(handler=_references)
+
 
 def _synth(args: argparse.Namespace) -> int:
     from larpose.synth.render import main
@@ -128,6 +145,14 @@ def _coverage(args: argparse.Namespace) -> int:
     from larpose.data.coverage import main
 
     main(args.dataset_dir, against=args.against, out_dir=args.out, plots=not args.no_plots)
+    return 0
+
+
+def _references(args: argparse.Namespace) -> int:
+    from larpose.matching import add_reference_views
+
+    config = KeyframeConfig(spacing_m=args.spacing_m, spacing_deg=args.spacing_deg, features=args.features)
+    print(add_reference_views(args.bundle, args.dataset_dir, config, overwrite=args.overwrite))
     return 0
 
 

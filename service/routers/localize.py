@@ -7,7 +7,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, Request
 
-from service.deps import IterationsParam, PriorPoseParam, RequestIdDep, SceneParam, ServiceDep
+from service.deps import IterationsParam, MatchParam, PriorPoseParam, RequestIdDep, SceneParam, ServiceDep
 from service.imaging import decode_image
 from service.pipeline import LocalizationResult
 from service.problems import problem_responses
@@ -25,7 +25,7 @@ router = APIRouter(prefix="/v1", tags=["localize"])
     responses=problem_responses(
         "bad_request", "payload_too_large", "image_too_large", "unsupported_media_type", "validation_error",
         "missing_image", "empty_image", "invalid_image", "truncated_image", "iterations_out_of_range",
-        "unknown_scene", "invalid_prior_pose", "overloaded",
+        "unknown_scene", "invalid_prior_pose", "no_reference_views", "overloaded",
     ),
 )
 async def localize(
@@ -35,10 +35,13 @@ async def localize(
     iterations: IterationsParam,
     scene: SceneParam,
     prior_pose: PriorPoseParam,
+    match: MatchParam,
     trace: Annotated[bool, Query(description="include every refinement iteration in the answer")] = False,
 ) -> LocalizeResponse:
     """Camera pose of one image: APR estimate, then `iterations` PAE-RPR refinement steps, started
-    from the APR estimate or, with `prior_pose`, from the caller's pose (a tracked pose to correct).
+    from the APR estimate or, with `prior_pose`, from the caller's pose (a tracked pose to correct),
+    then, when the bundle has reference views, matching against the keyframes nearest to that pose
+    and PnP (`match` reports whether its pose was taken).
 
     Poses are camera-to-world: position_m is the camera centre in the scene's world frame
     (metres), quaternion_wxyz the camera-to-world rotation, w first. `convergence` reports how far
@@ -52,7 +55,8 @@ async def localize(
         start = time.perf_counter()
         image = decode_image(data, settings.max_image_pixels, settings.max_aspect_ratio)
         decode_ms = (time.perf_counter() - start) * 1e3
-        return localizer.localize(image, iterations, scene=scene, prior_pose=prior_pose, trace=trace), decode_ms
+        return localizer.localize(image, iterations, scene=scene, prior_pose=prior_pose, trace=trace,
+                                  match=match), decode_ms
 
     result, decode_ms = await service.run_inference(work)
     service.metrics.observe_stages(result.timings, decode_ms)

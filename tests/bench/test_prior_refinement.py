@@ -21,7 +21,11 @@ def test_prior_refinement_on_the_bundle_samples(tmp_path, capsys):
     for row in rows:
         assert row["start"]["position_m"] == pytest.approx(row["distance_m"])
         assert row["start"]["orientation_deg"] == pytest.approx(row["angle_deg"], abs=1e-4)
-        assert set(row) == {"distance_m", "angle_deg", "start", "refined_1", "refined_3"}
+        assert set(row) == {"distance_m", "angle_deg", "start", "refined_1", "refined_3", "matched"}
+        # The default bundle has reference views: from priors this close, PnP is taken for most samples
+        # and lands far closer than the prior.
+        assert row["matched"]["accepted_fraction"] >= 0.5
+        assert row["matched"]["position_m"] < 0.5 * row["distance_m"]
     confidence = figures["confidence"]
     split = confidence["by_converged"]
     assert split["converged"]["frames"] + split["not_converged"]["frames"] == 7

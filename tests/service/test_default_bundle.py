@@ -9,14 +9,21 @@ from service.pipeline import Localizer
 from service.settings import DEFAULT_BUNDLE_DIR, DEFAULT_BUNDLE_MAX_BYTES
 
 
-def _localize_samples(iterations, trace=False):
+def _localize_samples(iterations, trace=False, match=False):
+    """(manifest, [(sample, result)]): the graphs alone unless `match` (then PnP where it is taken)."""
     manifest = load_manifest(DEFAULT_BUNDLE_DIR, verify=True)
     localizer = Localizer.from_bundle(DEFAULT_BUNDLE_DIR, threads=1)
     results = []
     for sample in manifest.samples:
         rgb = np.asarray(Image.open(DEFAULT_BUNDLE_DIR / sample.file).convert("RGB"))
-        results.append((sample, localizer.localize(rgb, iterations=iterations, trace=trace)))
+        results.append((sample, localizer.localize(rgb, iterations=iterations, trace=trace, match=match)))
     return manifest, results
+
+
+def _position_errors(results, get=lambda r: r.pose):
+    t_est = np.array([get(r).position_m for _, r in results])
+    q_est = np.array([get(r).quaternion_wxyz for _, r in results])
+    return pose_errors(t_est, q_est, np.array([s.t for s, _ in results]), np.array([s.q for s, _ in results]))[0]
 
 
 def test_default_bundle_keeps_to_its_size_budget():
@@ -28,7 +35,7 @@ def test_default_bundle_has_a_sample_per_scene_and_its_figures():
     manifest = load_manifest(DEFAULT_BUNDLE_DIR, verify=True)
     assert sorted(s.scene for s in manifest.samples) == sorted(manifest.scenes)
     methods = manifest.metrics["methods"]
-    assert {"apr", f"refined_{manifest.default_iterations}"} <= set(methods)
+    assert {"apr", f"refined_{manifest.default_iterations}", "matched"} <= set(methods)
     # The figures are this bundle's own (bench.bundle_accuracy --record), not its float32 parent's.
     precision = "int8" if manifest.quantized else "float32"
     assert f"onnxruntime ({precision}" in manifest.metrics["source"]
@@ -63,3 +70,17 @@ def test_default_bundle_apr_only_equals_the_start_of_refinement():
         assert a.pose == a.apr_pose
         np.testing.assert_allclose(r.apr_pose.position_m, a.apr_pose.position_m, atol=1e-6)
         assert len(r.trace) == 3 and r.trace[-1].pose == r.pose
+
+
+def test_default_bundle_matching_puts_its_samples_closer_than_the_graphs():
+    manifest = load_manifest(DEFAULT_BUNDLE_DIR)
+    assert manifest.reference_views is not None
+    _, graphs = _localize_samples(manifest.default_iterations)
+    _, matched = _localize_samples(manifest.default_iterations, match=True)
+    taken = [r.match.pose is not None for _, r in matched]
+    # On the test split PnP is taken for most frames and the median error drops several-fold; on the
+    # seven samples at least four must be taken, and the median must at least halve.
+    assert sum(taken) >= 4, [r.match.reason for _, r in matched]
+    assert np.median(_position_errors(matched)) < 0.5 * np.median(_position_errors(graphs))
+    for (_, g), (_, m), took in zip(graphs, matched, taken):
+        assert m.apr_pose == g.apr_pose and (took or m.pose == g.pose)

@@ -26,7 +26,7 @@ async def test_response_schema_and_values(shared_app, localizer, sample_png):
     assert r.status_code == 200, r.text
     body = r.json()
     assert set(body) == {"request_id", "bundle_id", "iterations", "pose", "apr_pose", "start", "scene",
-                         "convergence", "trace", "timing_ms", "memory"}
+                         "convergence", "trace", "match", "timing_ms", "memory"}
     assert body["start"] == "apr"
     assert body["bundle_id"] == localizer.manifest.bundle_id
     assert body["iterations"] == 3 and body["trace"] is None

@@ -1,0 +1,296 @@
+"""Refinement by matching: the query's SIFT keypoints against stored training views with depth,
+then PnP + RANSAC (OpenCV), the structure-based step of hierarchical localization (hloc).
+
+A bundle's ``reference_views.npz`` holds, per scene, keyframes of the training walks: each one's
+pose and its SIFT keypoints (uint8 descriptors) lifted to world points by the frame's depth. For a
+query, the keyframes nearest to the current estimate (metres + degrees / ``deg_per_m``) are
+matched (Lowe's ratio test); their 2D-3D correspondences go through ``cv2.solvePnPRansac`` and a
+Levenberg-Marquardt refit on the inliers. The PnP pose replaces the estimate only with at least
+``min_inliers`` inliers; otherwise the estimate stands and the result says why. Torch-free.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import zipfile
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from larpose.data.index import load_split
+from larpose.data.intrinsics import Intrinsics
+from larpose.bundle import FileSpec, file_spec, load_manifest, write_manifest
+from larpose.errors import BundleError
+from larpose.fsio import atomic_write_bytes
+from larpose.pose import orientation_error_deg, quat_to_rotmat, rotmat_to_quat
+
+REFERENCE_VIEWS_NAME = "reference_views.npz"
+DESCRIPTOR_BYTES = 128
+
+
+@dataclass(frozen=True)
+class KeyframeConfig:
+    """How the reference views are chosen and described.
+
+    A training frame becomes a keyframe unless an earlier keyframe of its scene lies within
+    `spacing_m` and `spacing_deg` of it (a greedy cover in label order). `features`: SIFT keypoints
+    detected per keyframe; those without depth are dropped."""
+
+    spacing_m: float = 1.0
+    spacing_deg: float = 45.0
+    features: int = 500
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """The query side. `views`: keyframes matched per query; `deg_per_m`: degrees that weigh as much as
+    a metre when ranking keyframes by distance to the estimate; `ratio`: Lowe's ratio test;
+    `reprojection_px`: RANSAC inlier threshold at the references' resolution; `min_inliers`: fewer
+    and the estimate is kept."""
+
+    views: int = 5
+    features: int = 1000
+    deg_per_m: float = 30.0
+    ratio: float = 0.8
+    reprojection_px: float = 3.0
+    ransac_iterations: int = 1000
+    min_inliers: int = 15
+    pnp: int = cv2.SOLVEPNP_P3P
+    """The solver RANSAC runs on its samples (an OpenCV SOLVEPNP_* flag)."""
+
+
+@dataclass(frozen=True)
+class ReferenceViews:
+    """Keyframes of every scene, their features concatenated.
+
+    scenes: scene names (index = scene id, as the bundle's). view_scene (V,) int64; view_t (V, 3),
+    view_q (V, 4) float64 camera-to-world poses; view_start (V + 1,) int64 offsets into the feature
+    arrays; descriptors (F, 128) uint8 SIFT; points_world (F, 3) float32 metres. intrinsics: the
+    references' camera (queries are assumed to share it, resized)."""
+
+    scenes: tuple[str, ...]
+    view_scene: np.ndarray
+    view_t: np.ndarray
+    view_q: np.ndarray
+    view_start: np.ndarray
+    descriptors: np.ndarray
+    points_world: np.ndarray
+    intrinsics: Intrinsics
+    keyframes: KeyframeConfig
+
+    def __post_init__(self) -> None:
+        views = len(self.view_scene)
+        if self.view_t.shape != (views, 3) or self.view_q.shape != (views, 4) or self.view_start.shape != (views + 1,):
+            raise ValueError("reference views: per-view arrays disagree in length")
+        if self.descriptors.shape != (self.view_start[-1], DESCRIPTOR_BYTES) or self.descriptors.dtype != np.uint8:
+            raise ValueError(f"reference views: descriptors must be ({self.view_start[-1]}, 128) uint8")
+        if self.points_world.shape != (self.view_start[-1], 3):
+            raise ValueError("reference views: points_world must have one row per descriptor")
+        if np.any(np.diff(self.view_start) < 0) or self.view_start[0] != 0:
+            raise ValueError("reference views: view_start must rise from 0")
+        if views and not 0 <= self.view_scene.min() <= self.view_scene.max() < len(self.scenes):
+            raise ValueError("reference views: a view names an unknown scene")
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.view_scene, self.view_t, self.view_q, self.view_start,
+                                      self.descriptors, self.points_world))
+
+    def to_bytes(self) -> bytes:
+        buffer = io.BytesIO()
+        np.savez_compressed(
+            buffer, scenes=np.array(self.scenes), view_scene=self.view_scene, view_t=self.view_t,
+            view_q=self.view_q, view_start=self.view_start, descriptors=self.descriptors,
+            points_world=self.points_world, intrinsics=np.array(list(asdict(self.intrinsics).values())),
+            keyframes=np.array(list(asdict(self.keyframes).values())))
+        return buffer.getvalue()
+
+    @classmethod
+    def read(cls, path: str | Path) -> ReferenceViews:
+        path = Path(path)
+        try:
+            with np.load(io.BytesIO(path.read_bytes()), allow_pickle=False) as z:
+                w, h, *rest = z["intrinsics"].tolist()
+                return cls(
+                    scenes=tuple(str(s) for s in z["scenes"]), view_scene=z["view_scene"].astype(np.int64),
+                    view_t=z["view_t"], view_q=z["view_q"], view_start=z["view_start"].astype(np.int64),
+                    descriptors=z["descriptors"], points_world=z["points_world"],
+                    intrinsics=Intrinsics(int(w), int(h), *rest),
+                    keyframes=KeyframeConfig(*z["keyframes"].tolist()[:2], int(z["keyframes"][2])))
+        except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+            raise BundleError(path, f"invalid reference views: {exc}") from None
+
+
+def sift(features: int) -> cv2.SIFT:
+    """OpenCV SIFT keeping the `features` strongest keypoints."""
+    return cv2.SIFT_create(nfeatures=features)
+
+
+def detect(detector: cv2.SIFT, gray_hw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((K, 2) float32 keypoint pixel coordinates, (K, 128) uint8 descriptors) of a uint8 image
+    (OpenCV's SIFT rounds its descriptor entries to 0..255 and returns them as float32)."""
+    keypoints, descriptors = detector.detectAndCompute(gray_hw, None)
+    if descriptors is None:
+        return np.zeros((0, 2), np.float32), np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
+    return np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2), descriptors.astype(np.uint8)
+
+
+def select_keyframes(t_n3: np.ndarray, q_n4: np.ndarray, config: KeyframeConfig) -> np.ndarray:
+    """Indices of the greedy cover: a frame is kept unless a kept one is within both spacings."""
+    kept: list[int] = []
+    for i in range(len(t_n3)):
+        if kept:
+            near = np.linalg.norm(t_n3[kept] - t_n3[i], axis=1) <= config.spacing_m
+            if near.any():
+                close = orientation_error_deg(q_n4[kept][near], np.broadcast_to(q_n4[i], (int(near.sum()), 4)))
+                if (close <= config.spacing_deg).any():
+                    continue
+        kept.append(i)
+    return np.array(kept, dtype=np.int64)
+
+
+def lift_to_world(uv_k2: np.ndarray, depth_m_hw: np.ndarray, intrinsics: Intrinsics, t: np.ndarray,
+                  q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((K, 3) world points, (K,) bool valid) of keypoints through the nearest pixel's depth."""
+    u = np.clip(np.rint(uv_k2[:, 0]).astype(int), 0, depth_m_hw.shape[1] - 1)
+    v = np.clip(np.rint(uv_k2[:, 1]).astype(int), 0, depth_m_hw.shape[0] - 1)
+    z = depth_m_hw[v, u]
+    cam = np.stack([(uv_k2[:, 0] - intrinsics.cx) / intrinsics.fx * z,
+                    (uv_k2[:, 1] - intrinsics.cy) / intrinsics.fy * z, z], axis=1)
+    return cam @ quat_to_rotmat(q).T + t, z > 0
+
+
+def build_reference_views(data_dir: str | Path, scenes: list[str], config: KeyframeConfig = KeyframeConfig()
+                          ) -> ReferenceViews:
+    """Keyframes of `data_dir`'s training split (color and depth PNGs, intrinsics.json) for `scenes`."""
+    data_dir = Path(data_dir)
+    labels = load_split(data_dir, "train")
+    intrinsics = Intrinsics.for_dataset(data_dir)
+    detector = sift(config.features)
+    view_scene, view_t, view_q, counts, descriptors, points = [], [], [], [0], [], []
+    for scene_id, scene in enumerate(scenes):
+        rows = np.flatnonzero(labels.scene == scene)
+        if not len(rows):
+            raise ValueError(f"{data_dir}: no training frames of scene {scene!r}")
+        keep = rows[select_keyframes(labels.t[rows], labels.q[rows], config)]
+        for i in tqdm(keep, desc=f"reference views {scene}", unit="view", leave=False):
+            color = data_dir / labels.img_path[i]
+            depth_path = color.with_name(color.name.replace(".color.png", ".depth.png"))
+            with Image.open(color) as image:
+                uv, desc = detect(detector, np.asarray(image.convert("L")))
+            with Image.open(depth_path) as depth:
+                depth_m = np.asarray(depth, dtype=np.float64) * intrinsics.depth_unit_m
+            xyz, valid = lift_to_world(uv, depth_m, intrinsics, labels.t[i], labels.q[i])
+            view_scene.append(scene_id)
+            view_t.append(labels.t[i])
+            view_q.append(labels.q[i])
+            counts.append(int(valid.sum()))
+            descriptors.append(desc[valid])
+            points.append(xyz[valid].astype(np.float32))
+    return ReferenceViews(
+        scenes=tuple(scenes), view_scene=np.array(view_scene, np.int64), view_t=np.array(view_t),
+        view_q=np.array(view_q), view_start=np.cumsum(counts).astype(np.int64),
+        descriptors=np.concatenate(descriptors), points_world=np.concatenate(points),
+        intrinsics=intrinsics, keyframes=config)
+
+
+def write_reference_views(bundle_dir: str | Path, views: ReferenceViews) -> FileSpec:
+    """Write ``bundle_dir/reference_views.npz`` atomically, mode 0644; returns its FileSpec."""
+    os.chmod(atomic_write_bytes(Path(bundle_dir) / REFERENCE_VIEWS_NAME, views.to_bytes()), 0o644)
+    return file_spec(bundle_dir, REFERENCE_VIEWS_NAME)
+
+
+def load_reference_views(bundle_dir: str | Path, spec: FileSpec | None) -> ReferenceViews | None:
+    """The reference views a manifest lists (checksum verified by ``load_manifest``), None without."""
+    return None if spec is None else ReferenceViews.read(Path(bundle_dir) / spec.file)
+
+
+def add_reference_views(bundle_dir: str | Path, data_dir: str | Path, config: KeyframeConfig = KeyframeConfig(),
+                        overwrite: bool = False) -> Path:
+    """Build the reference views of `data_dir`'s training split for an existing bundle's scenes, write
+    them, list them with their sha256 in the manifest, verify; returns the file's path."""
+    bundle_dir = Path(bundle_dir)
+    manifest = load_manifest(bundle_dir, verify=True)
+    if manifest.reference_views is not None and not overwrite:
+        raise BundleError(bundle_dir / manifest.reference_views.file, "the bundle has reference views; pass overwrite")
+    spec = write_reference_views(bundle_dir, build_reference_views(data_dir, manifest.scenes, config))
+    os.chmod(write_manifest(bundle_dir, manifest.model_copy(update={"reference_views": spec})), 0o644)
+    load_manifest(bundle_dir, verify=True)
+    return bundle_dir / spec.file
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """pose: (7,) [t, q] from PnP, or None when the estimate stands (`reason` says why).
+    correspondences: 2D-3D matches that passed the ratio test; inliers: RANSAC's; views: keyframe ids."""
+
+    pose: np.ndarray | None
+    correspondences: int
+    inliers: int
+    views: tuple[int, ...]
+    reason: str | None = None
+
+
+class Matcher:
+    """Refines a pose of a scene by matching a query image against the nearest reference views."""
+
+    def __init__(self, references: ReferenceViews, config: MatchConfig = MatchConfig()):
+        self.references = references
+        self.config = config
+        self._detector = sift(config.features)
+        self._matcher = cv2.BFMatcher(cv2.NORM_L2)
+        self._descriptors = references.descriptors.astype(np.float32)  # OpenCV matches float32 ~7x faster
+
+    def nearest_views(self, scene_id: int, pose_7: np.ndarray) -> np.ndarray:
+        """Ids of the scene's `views` keyframes nearest to the pose (metres + degrees / deg_per_m)."""
+        refs = self.references
+        ids = np.flatnonzero(refs.view_scene == scene_id)
+        cost = (np.linalg.norm(refs.view_t[ids] - pose_7[:3], axis=1)
+                + orientation_error_deg(refs.view_q[ids], np.broadcast_to(pose_7[3:], (len(ids), 4))) / self.config.deg_per_m)
+        return ids[np.argsort(cost, kind="stable")[: self.config.views]]
+
+    def refine(self, image: Image.Image, scene_id: int, pose_7: np.ndarray) -> MatchResult:
+        """PnP pose of `image` (RGB, the references' aspect ratio) from keyframes near `pose_7`."""
+        intrinsics = self.references.intrinsics
+        if image.width * intrinsics.height != image.height * intrinsics.width:
+            return MatchResult(None, 0, 0, (), f"image {image.width}x{image.height} has another aspect ratio "
+                                                f"than the reference views' {intrinsics.width}x{intrinsics.height}")
+        if image.size != (intrinsics.width, intrinsics.height):
+            image = image.resize((intrinsics.width, intrinsics.height), Image.BILINEAR)
+        uv, desc = detect(self._detector, np.asarray(image.convert("L")))
+        return self._solve(uv, desc.astype(np.float32), self.nearest_views(scene_id, np.asarray(pose_7, np.float64)))
+
+    def _solve(self, uv_k2: np.ndarray, desc_k128: np.ndarray, views: np.ndarray) -> MatchResult:
+        """Ratio-test matches of the query's keypoints in `views`, then PnP RANSAC + LM on the inliers."""
+        cfg, refs = self.config, self.references
+        image_pts, world_pts = [], []
+        for view in views:
+            start, stop = refs.view_start[view], refs.view_start[view + 1]
+            if len(desc_k128) == 0 or stop - start < 2:
+                continue
+            for pair in self._matcher.knnMatch(desc_k128, self._descriptors[start:stop], k=2):
+                if len(pair) == 2 and pair[0].distance < cfg.ratio * pair[1].distance:
+                    image_pts.append(uv_k2[pair[0].queryIdx])
+                    world_pts.append(refs.points_world[start + pair[0].trainIdx])
+        views_t = tuple(int(v) for v in views)
+        if len(image_pts) < max(cfg.min_inliers, 4):
+            return MatchResult(None, len(image_pts), 0, views_t, "too few correspondences")
+        image_n2 = np.array(image_pts, np.float64)
+        world_n3 = np.array(world_pts, np.float64)
+        camera = refs.intrinsics.K()
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+            world_n3, image_n2, camera, None, iterationsCount=cfg.ransac_iterations,
+            reprojectionError=cfg.reprojection_px, flags=cfg.pnp)
+        count = 0 if inliers is None else len(inliers)
+        if not ok or count < cfg.min_inliers:
+            return MatchResult(None, len(image_pts), count, views_t, "too few inliers")
+        rvec, tvec = cv2.solvePnPRefineLM(world_n3[inliers[:, 0]], image_n2[inliers[:, 0]], camera, None, rvec, tvec)
+        cam_from_world = cv2.Rodrigues(rvec)[0]
+        t = -cam_from_world.T @ tvec.ravel()
+        return MatchResult(np.concatenate([t, rotmat_to_quat(cam_from_world.T)]), len(image_pts), count, views_t)

@@ -1,0 +1,114 @@
+"""Refinement by matching (larpose.matching) on the rendered pipeline dataset: keyframes, the npz,
+and PnP against the training views' depth."""
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from larpose.bundle import load_manifest
+from larpose.data.index import load_split
+from larpose.errors import BundleError
+from larpose.matching import (
+    KeyframeConfig,
+    Matcher,
+    MatchConfig,
+    ReferenceViews,
+    add_reference_views,
+    build_reference_views,
+    select_keyframes,
+)
+from larpose.pose import orientation_error_deg, perturb_pose, position_error_m
+
+EVERY_FRAME = KeyframeConfig(spacing_m=0.0, spacing_deg=0.0, features=300)
+
+
+@pytest.fixture(scope="module")
+def scenes(pipeline_dataset):
+    return sorted(np.unique(load_split(pipeline_dataset, "train").scene).tolist())
+
+
+@pytest.fixture(scope="module")
+def references(pipeline_dataset, scenes):
+    return build_reference_views(pipeline_dataset, scenes, EVERY_FRAME)
+
+
+def _refine_from_perturbed(matcher, data_dir, scenes, split, rng):
+    """(errors (m, deg) of accepted PnP poses, number of frames) from 0.3 m / 10 deg off the truth."""
+    labels = load_split(data_dir, split)
+    errors = []
+    for i in range(len(labels)):
+        start = perturb_pose(np.concatenate([labels.t[i], labels.q[i]])[None], 0.3, 10.0, rng)[0]
+        with Image.open(data_dir / labels.img_path[i]) as image:
+            result = matcher.refine(image.convert("RGB"), scenes.index(labels.scene[i]), start)
+        if result.pose is not None:
+            assert result.inliers >= matcher.config.min_inliers and result.reason is None
+            errors.append((float(position_error_m(result.pose[:3], labels.t[i])),
+                           float(orientation_error_deg(result.pose[3:], labels.q[i]))))
+    return np.array(errors).reshape(-1, 2), len(labels)
+
+
+def test_keyframes_cover_every_frame_and_are_spread(rng):
+    t = rng.uniform(0, 3, (200, 3))
+    q = perturb_pose(np.tile([0, 0, 0, 1.0, 0, 0, 0], (200, 1)), 0.0, 30.0, rng)[:, 3:]
+    config = KeyframeConfig(spacing_m=0.5, spacing_deg=25.0)
+    kept = select_keyframes(t, q, config)
+    assert 1 < len(kept) < len(t) and kept[0] == 0
+
+    def near(i, j):
+        return (np.linalg.norm(t[i] - t[j]) <= config.spacing_m
+                and orientation_error_deg(q[i], q[j]) <= config.spacing_deg)
+
+    assert all(any(near(i, k) for k in kept) for i in range(len(t)))
+    assert not any(near(a, b) for n, a in enumerate(kept) for b in kept[:n])
+
+
+def test_training_views_are_recovered_from_a_perturbed_pose(pipeline_dataset, scenes, references, rng):
+    errors, frames = _refine_from_perturbed(Matcher(references, MatchConfig(views=3)), pipeline_dataset, scenes,
+                                            "train", rng)
+    # Every frame is a keyframe: the query finds itself; depth and PnP put it back within centimetres,
+    # where a wrong lift (camera axes, pose direction) or a wrong intrinsics scale cannot.
+    assert len(errors) >= 0.6 * frames
+    assert np.median(errors[:, 0]) < 0.03 and np.median(errors[:, 1]) < 1.0
+
+
+def test_unseen_views_are_refined_where_pnp_is_taken(pipeline_dataset, scenes, references, rng):
+    errors, frames = _refine_from_perturbed(Matcher(references, MatchConfig(views=3)), pipeline_dataset, scenes,
+                                            "test", rng)
+    # At 96x72 most test frames of a scene without texture find too few matches (the estimate stands);
+    # those taken land far closer than the 0.3 m / 10 deg start.
+    assert len(errors) >= 6
+    assert np.median(errors[:, 0]) < 0.1 and np.median(errors[:, 1]) < 3.0
+
+
+def test_other_aspect_ratio_keeps_the_estimate(references):
+    result = Matcher(references).refine(Image.new("RGB", (64, 64)), 0, np.array([0, 0, 0, 1.0, 0, 0, 0]))
+    assert result.pose is None and "aspect ratio" in result.reason
+
+
+def test_reference_views_round_trip_and_reject_a_damaged_file(references, tmp_path):
+    path = tmp_path / "views.npz"
+    path.write_bytes(references.to_bytes())
+    again = ReferenceViews.read(path)
+    assert again.scenes == references.scenes and again.keyframes == EVERY_FRAME
+    assert again.intrinsics == references.intrinsics
+    for name in ("view_scene", "view_t", "view_q", "view_start", "descriptors", "points_world"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(references, name))
+    path.write_bytes(references.to_bytes()[:1000])
+    with pytest.raises(BundleError, match="invalid reference views"):
+        ReferenceViews.read(path)
+
+
+def test_added_to_a_bundle_they_are_listed_and_checksummed(pipeline_bundle, pipeline_dataset, tmp_path):
+    import shutil
+
+    bundle = shutil.copytree(pipeline_bundle, tmp_path / "bundle")
+    path = add_reference_views(bundle, pipeline_dataset, EVERY_FRAME)
+    manifest = load_manifest(bundle, verify=True)
+    assert manifest.reference_views.file == path.name and path.name in manifest.files()
+    with pytest.raises(BundleError, match="pass overwrite"):
+        add_reference_views(bundle, pipeline_dataset, EVERY_FRAME)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(BundleError, match="sha256"):
+        load_manifest(bundle, verify=True)
