@@ -39,7 +39,7 @@ def _lifespan(settings: Settings, fleet_readiness: Callable[[], Awaitable[str | 
         log.info("loading bundle %s (%d onnxruntime threads per session)", settings.bundle_dir, threads)
         try:
             localizer = await anyio.to_thread.run_sync(
-                Localizer.from_bundle, settings.bundle_dir, threads, True, settings.convergence()
+                Localizer.from_bundle, settings.bundle_dir, threads, True, settings.convergence(), settings.match
             )
         except LarposeError as exc:
             log.error("refusing to start: %s", exc)

@@ -185,9 +185,10 @@ class Localizer:
 
     @classmethod
     def from_bundle(cls, bundle_dir: str | Path, threads: int, verify: bool = True,
-                    convergence: ConvergenceRule = ConvergenceRule()) -> Localizer:
+                    convergence: ConvergenceRule = ConvergenceRule(), use_references: bool = True) -> Localizer:
         """Validate the bundle (checksums too, with `verify`) and create its sessions."""
-        return cls(bundle_dir, load_manifest(bundle_dir, verify=verify), threads, convergence)
+        return cls(bundle_dir, load_manifest(bundle_dir, verify=verify), threads, convergence,
+                   use_references=use_references)
 
     @property
     def scenes(self) -> list[str]:

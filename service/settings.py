@@ -76,6 +76,11 @@ class Settings(BaseSettings):
     )
     benchmark_max_repeats: int = Field(default=200, ge=1, description="largest repeats per benchmark call")
     max_batch: int = Field(default=8, ge=1, description="most images in one Open Inference Protocol request")
+    match: bool = Field(
+        default=True,
+        description="load the bundle's reference views and match requests against them (a request's match=false "
+        "skips it); false serves the graphs alone",
+    )
     converged_max_step_m: float = Field(
         default=ConvergenceRule.max_step_m, ge=0,
         description="converged when the last refinement step moved the camera centre by at most this, metres",

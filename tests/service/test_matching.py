@@ -81,3 +81,16 @@ async def test_match_true_without_reference_views_is_a_problem(shared_app, sampl
     again = await shared_app.client.post("/v1/localize", files={"image": ("q.png", sample_png, "image/png")})
     assert again.status_code == 200 and again.json()["match"] is None
 
+
+
+async def test_the_match_setting_off_serves_the_graphs_alone(matched_bundle, training_frame):
+    image, _, start = training_frame
+    prior = ",".join(f"{v:.9f}" for v in start)
+    async with running_app(make_settings(matched_bundle, match=False)) as app:
+        assert app.service.localizer.matcher is None
+        r = await app.client.post("/v1/localize", params={"iterations": 0, "prior_pose": prior},
+                                  files={"image": ("q.png", encode_image(np.asarray(image)), "image/png")})
+        assert r.status_code == 200 and r.json()["match"] is None
+        refused = await app.client.post("/v1/localize", params={"match": "true"},
+                                        files={"image": ("q.png", encode_image(np.asarray(image)), "image/png")})
+        assert refused.status_code == 422 and refused.json()["code"] == "no_reference_views"
