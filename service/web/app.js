@@ -238,6 +238,12 @@ function facts(result, truth) {
       : `${c.converged ? "yes" : "no"}: last step ${c.last_step_m.toFixed(3)} m / ${c.last_step_deg.toFixed(2)} deg ` +
         `(threshold ${c.max_step_m} m / ${c.max_step_deg} deg)`],
   ];
+  if (result.match) {
+    const m = result.match;
+    rows.push(["Matching", m.accepted
+      ? `PnP pose taken: ${m.inliers} inliers of ${m.correspondences} matches, keyframes ${m.views.join(", ")}`
+      : `not taken (${m.reason}): the refined pose stands`]);
+  }
   if (truth) {
     const d = Math.hypot(...result.pose.position_m.map((v, i) => v - truth.t[i]));
     rows.push(["Error vs ground truth", `${d.toFixed(3)} m / ${angleDeg(result.pose.quaternion_wxyz, truth.q).toFixed(2)} deg`]);
@@ -260,6 +266,7 @@ function timing(t) {
   const stages = [["decode", t.decode_ms], ["preprocess", t.preprocess_ms], ["apr", t.apr_ms]];
   if (t.image_encode_ms !== null) stages.push(["image_encode", t.image_encode_ms]);
   t.refine_ms.forEach((ms, i) => stages.push([`refine ${i + 1}`, ms]));
+  if (t.match_ms !== null) stages.push(["match", t.match_ms]);
   const total = stages.reduce((sum, [, ms]) => sum + ms, 0) || 1;
   const bar = $("timing");
   const legend = $("timing-legend");

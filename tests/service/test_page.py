@@ -127,9 +127,12 @@ def test_page_localizes_a_sample_on_the_scene_map(browser, mapped_server, tmp_pa
     truth = next(s for s in model["samples"] if s["file"].endswith("cafe-000.png"))
     assert _drawn_at(tab, "#map .marker.truth") == pytest.approx((truth["t"][a], -truth["t"][b]), abs=1e-6)
     facts = page.locator("#facts").inner_text()
-    for text in (result["scene"]["name"], "probability", "Converged", "Error vs ground truth", "RSS"):
+    for text in (result["scene"]["name"], "probability", "Converged", "Error vs ground truth", "RSS", "Matching"):
         assert text in facts
-    assert page.locator("#timing .stage").count() == 3 + 3  # decode, preprocess, apr, 3 refinement steps
+    assert (f"{result['match']['inliers']} inliers" in facts) == result["match"]["accepted"]
+    # decode, preprocess, apr, 3 refinement steps, matching (the default bundle has reference views)
+    assert page.locator("#timing .stage").count() == 3 + 3 + 1
+    assert page.locator("#timing .stage.match").count() == 1
     assert "training cameras" in page.locator("#map-note").inner_text()
     shot = SCREENSHOT if os.environ.get("LARPOSE_UPDATE_SCREENSHOT") == "1" else tmp_path / "page.png"
     page.screenshot(path=str(shot), full_page=True)
