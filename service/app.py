@@ -117,7 +117,7 @@ def _integers(schema: dict[str, Any]) -> list[dict[str, Any]]:
 def _bounds_in_openapi(app: FastAPI, settings: Settings) -> None:
     """Put the served bundle's limits into the OpenAPI schema, so a schema-valid request is accepted:
     ``scene`` lists the scene names, ``iterations`` and ``repeats`` get their maxima, the benchmark's
-    ``iterations`` list at most MAX_CASES items.
+    ``iterations`` list at most MAX_CASES items, and ``match`` can only be false without reference views.
 
     The schema is served after the lifespan validated the bundle; reading the manifest then costs
     one small JSON file per /openapi.json request.
@@ -135,6 +135,8 @@ def _bounds_in_openapi(app: FastAPI, settings: Settings) -> None:
                     continue
                 if name == "scene":
                     parameter["schema"] = {"type": "string", "enum": manifest.scenes, "title": "Scene"}
+                if name == "match" and (manifest.reference_views is None or not settings.match):
+                    parameter["schema"] = {"type": "boolean", "enum": [False], "title": "Match"}
                 for integer in _integers(value) if name in maxima else ():
                     integer["maximum"] = maxima[name]
                 for array in (part for part in value.get("anyOf", ()) if part.get("type") == "array"):

@@ -10,6 +10,8 @@ from service.problems import ProblemError
 
 MULTIPART = "multipart/form-data"
 FIELD = "image"
+MAX_OTHER_FIELDS = 8
+"""Form fields besides the image that a multipart upload may carry (ignored; more is a 400)."""
 
 IMAGE_BODY_OPENAPI = {
     "requestBody": {
@@ -17,7 +19,7 @@ IMAGE_BODY_OPENAPI = {
         "description": f"the image as a multipart file field '{FIELD}', or as the raw body (JPEG, PNG or WEBP)",
         "content": {
             MULTIPART: {
-                "schema": {"type": "object", "required": [FIELD],
+                "schema": {"type": "object", "required": [FIELD], "maxProperties": 1 + MAX_OTHER_FIELDS,
                            "properties": {FIELD: {"type": "string", "format": "binary"}}}
             },
             **{media: {"schema": {"type": "string", "format": "binary"}} for media in ALLOWED_MEDIA_TYPES},
@@ -42,7 +44,7 @@ async def read_image_upload(request: Request, required: bool = True) -> bytes | 
     """
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if media == MULTIPART:
-        async with request.form(max_files=1, max_fields=8) as form:
+        async with request.form(max_files=1, max_fields=MAX_OTHER_FIELDS) as form:
             part = form.get(FIELD)
             if part is None and not required:
                 return None

@@ -62,7 +62,10 @@ def test_builds_checks_and_installs_the_int8_bundle(tmp_path, pipeline_dataset, 
     frames = len((pipeline_dataset / "labels" / "test.csv").read_text().splitlines()) - 1
     assert figures["bundle"]["frames"] == figures["compare"]["frames"] == frames
     assert (figures["bundle"]["bundle"]["quantized"], figures["compare"]["bundle"]["quantized"]) == (False, True)
-    assert set(figures["deviation"]) == {"apr", "refined_1", "refined_2", "refined_3", "same_scene_fraction"}
+    # step 4 added reference views: the answered pose after matching is a method of its own
+    assert set(figures["deviation"]) == {"apr", "refined_1", "refined_2", "refined_3", "matched",
+                                         "same_scene_fraction"}
+    assert installed.reference_views is not None
     # Each manifest carries its own bundle's figures (--record), the int8 one its int8 figures.
     assert fp32.metrics["methods"] == figures["bundle"]["methods"] and "(float32," in fp32.metrics["source"]
     assert installed.metrics["methods"] == figures["compare"]["methods"] and "(int8," in installed.metrics["source"]
