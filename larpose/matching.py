@@ -23,9 +23,9 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from larpose.bundle import FileSpec, file_spec, load_manifest, write_manifest
 from larpose.data.index import load_split
 from larpose.data.intrinsics import Intrinsics
-from larpose.bundle import FileSpec, file_spec, load_manifest, write_manifest
 from larpose.errors import BundleError
 from larpose.fsio import atomic_write_bytes
 from larpose.pose import orientation_error_deg, quat_to_rotmat, rotmat_to_quat
@@ -96,11 +96,6 @@ class ReferenceViews:
             raise ValueError("reference views: view_start must rise from 0")
         if views and not 0 <= self.view_scene.min() <= self.view_scene.max() < len(self.scenes):
             raise ValueError("reference views: a view names an unknown scene")
-
-    @property
-    def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.view_scene, self.view_t, self.view_q, self.view_start,
-                                      self.descriptors, self.points_world))
 
     def to_bytes(self) -> bytes:
         buffer = io.BytesIO()
@@ -206,9 +201,17 @@ def write_reference_views(bundle_dir: str | Path, views: ReferenceViews) -> File
     return file_spec(bundle_dir, REFERENCE_VIEWS_NAME)
 
 
-def load_reference_views(bundle_dir: str | Path, spec: FileSpec | None) -> ReferenceViews | None:
-    """The reference views a manifest lists (checksum verified by ``load_manifest``), None without."""
-    return None if spec is None else ReferenceViews.read(Path(bundle_dir) / spec.file)
+def load_reference_views(bundle_dir: str | Path, spec: FileSpec | None, scenes: list[str]
+                         ) -> ReferenceViews | None:
+    """The reference views a manifest lists (checksum verified by ``load_manifest``), None without;
+    a BundleError when they describe other `scenes` than the bundle's."""
+    if spec is None:
+        return None
+    path = Path(bundle_dir) / spec.file
+    views = ReferenceViews.read(path)
+    if list(views.scenes) != list(scenes):
+        raise BundleError(path, f"reference views of scenes {list(views.scenes)}, the bundle's are {list(scenes)}")
+    return views
 
 
 def add_reference_views(bundle_dir: str | Path, data_dir: str | Path, config: KeyframeConfig = KeyframeConfig(),

@@ -167,7 +167,8 @@ class Localizer:
         self.threads = threads
         self.convergence = convergence
         self.bundle_bytes = sum((self.bundle_dir / f).stat().st_size for f in manifest.files())
-        references = load_reference_views(self.bundle_dir, manifest.reference_views) if use_references else None
+        references = (load_reference_views(self.bundle_dir, manifest.reference_views, manifest.scenes)
+                      if use_references else None)
         self.matcher = None if references is None else Matcher(references)
         """Refinement by matching, when the bundle has reference views and `use_references` (False: the
         graphs alone, what the benchmark compares with eager torch)."""

@@ -15,6 +15,7 @@ from larpose.matching import (
     ReferenceViews,
     add_reference_views,
     build_reference_views,
+    load_reference_views,
     select_keyframes,
 )
 from larpose.pose import orientation_error_deg, perturb_pose, position_error_m
@@ -105,6 +106,9 @@ def test_added_to_a_bundle_they_are_listed_and_checksummed(pipeline_bundle, pipe
     path = add_reference_views(bundle, pipeline_dataset, EVERY_FRAME)
     manifest = load_manifest(bundle, verify=True)
     assert manifest.reference_views.file == path.name and path.name in manifest.files()
+    assert load_reference_views(bundle, manifest.reference_views, manifest.scenes).scenes == tuple(manifest.scenes)
+    with pytest.raises(BundleError, match="the bundle's are"):
+        load_reference_views(bundle, manifest.reference_views, manifest.scenes[::-1])
     with pytest.raises(BundleError, match="pass overwrite"):
         add_reference_views(bundle, pipeline_dataset, EVERY_FRAME)
     data = bytearray(path.read_bytes())
