@@ -110,7 +110,7 @@ class ReferenceViews:
     def read(cls, path: str | Path) -> ReferenceViews:
         path = Path(path)
         try:
-            with np.load(io.BytesIO(path.read_bytes()), allow_pickle=False) as z:
+            with path.open("rb") as file, np.load(file, allow_pickle=False) as z:
                 w, h, *rest = z["intrinsics"].tolist()
                 return cls(
                     scenes=tuple(str(s) for s in z["scenes"]), view_scene=z["view_scene"].astype(np.int64),
@@ -248,7 +248,6 @@ class Matcher:
         self.config = config
         self._detector = sift(config.features)
         self._matcher = cv2.BFMatcher(cv2.NORM_L2)
-        self._descriptors = references.descriptors.astype(np.float32)  # OpenCV matches float32 ~7x faster
 
     def nearest_views(self, scene_id: int, pose_7: np.ndarray) -> np.ndarray:
         """Ids of the scene's `views` keyframes nearest to the pose (metres + degrees / deg_per_m)."""
@@ -277,7 +276,9 @@ class Matcher:
             start, stop = refs.view_start[view], refs.view_start[view + 1]
             if len(desc_k128) == 0 or stop - start < 2:
                 continue
-            for pair in self._matcher.knnMatch(desc_k128, self._descriptors[start:stop], k=2):
+            # float32 per view, not for the whole map: OpenCV matches float32 ~7x faster than uint8, and
+            # the map stays uint8 in memory (a quarter of the RSS)
+            for pair in self._matcher.knnMatch(desc_k128, refs.descriptors[start:stop].astype(np.float32), k=2):
                 if len(pair) == 2 and pair[0].distance < cfg.ratio * pair[1].distance:
                     image_pts.append(uv_k2[pair[0].queryIdx])
                     world_pts.append(refs.points_world[start + pair[0].trainIdx])
