@@ -241,13 +241,14 @@ class MatchResult:
 
 
 class Matcher:
-    """Refines a pose of a scene by matching a query image against the nearest reference views."""
+    """Refines a pose of a scene by matching a query image against the nearest reference views.
+
+    Keeps no per-call state (OpenCV's detector and matcher are made per call, a few microseconds),
+    so one instance serves concurrent threads, as the Localizer does."""
 
     def __init__(self, references: ReferenceViews, config: MatchConfig = MatchConfig()):
         self.references = references
         self.config = config
-        self._detector = sift(config.features)
-        self._matcher = cv2.BFMatcher(cv2.NORM_L2)
 
     def nearest_views(self, scene_id: int, pose_7: np.ndarray) -> np.ndarray:
         """Ids of the scene's `views` keyframes nearest to the pose (metres + degrees / deg_per_m)."""
@@ -265,20 +266,21 @@ class Matcher:
                                                 f"than the reference views' {intrinsics.width}x{intrinsics.height}")
         if image.size != (intrinsics.width, intrinsics.height):
             image = image.resize((intrinsics.width, intrinsics.height), Image.BILINEAR)
-        uv, desc = detect(self._detector, np.asarray(image.convert("L")))
+        uv, desc = detect(sift(self.config.features), np.asarray(image.convert("L")))
         return self._solve(uv, desc.astype(np.float32), self.nearest_views(scene_id, np.asarray(pose_7, np.float64)))
 
     def _solve(self, uv_k2: np.ndarray, desc_k128: np.ndarray, views: np.ndarray) -> MatchResult:
         """Ratio-test matches of the query's keypoints in `views`, then PnP RANSAC + LM on the inliers."""
         cfg, refs = self.config, self.references
         image_pts, world_pts = [], []
+        matcher = cv2.BFMatcher(cv2.NORM_L2)
         for view in views:
             start, stop = refs.view_start[view], refs.view_start[view + 1]
             if len(desc_k128) == 0 or stop - start < 2:
                 continue
             # float32 per view, not for the whole map: OpenCV matches float32 ~7x faster than uint8, and
             # the map stays uint8 in memory (a quarter of the RSS)
-            for pair in self._matcher.knnMatch(desc_k128, refs.descriptors[start:stop].astype(np.float32), k=2):
+            for pair in matcher.knnMatch(desc_k128, refs.descriptors[start:stop].astype(np.float32), k=2):
                 if len(pair) == 2 and pair[0].distance < cfg.ratio * pair[1].distance:
                     image_pts.append(uv_k2[pair[0].queryIdx])
                     world_pts.append(refs.points_world[start + pair[0].trainIdx])
