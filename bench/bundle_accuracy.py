@@ -74,7 +74,7 @@ def localize_split(localizer: Localizer, data_dir: Path, split: str, iterations:
             timings[stage].append(value)
         if result.match is not None:
             poses["matched"].append(_pose(result.pose))
-            accepted.append(result.match.pose is not None)
+            accepted.append(result.match.accepted)
             timings.setdefault("match", []).append(t.match_ms)
     out = {name: np.asarray(v, dtype=np.float64) for name, v in poses.items()}
     out["scene"] = np.asarray(scenes, dtype=np.int64)

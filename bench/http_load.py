@@ -47,6 +47,12 @@ from service.benchmarking import StageStats
 LOOPBACK = "127.0.0.1"
 
 
+def localize_params(iterations: int) -> dict[str, int | str]:
+    """Query of every timed POST /v1/localize: the graphs alone (``match=false``), as the in-process
+    Localizer the overhead is measured against (``bench.measure``) runs them."""
+    return {"iterations": iterations, "match": "false"}
+
+
 class ServerError(LarposeError):
     """The benchmarked server did not start or stopped early; the message ends with its log."""
 
@@ -240,7 +246,7 @@ async def run_level(base_url: str, body: bytes, content_type: str, iterations: i
     if concurrency < 1 or max_requests < 1 or duration_s <= 0:
         raise ValueError("need concurrency >= 1, max_requests >= 1 and duration_s > 0")
     headers = {"content-type": content_type}
-    params = {"iterations": iterations, "match": "false"}
+    params = localize_params(iterations)
     latency_ms: list[float] = []
     server_ms: list[float] = []
     decode_ms: list[float] = []
@@ -330,7 +336,7 @@ def paired_overhead(base_url: str, body: bytes, content_type: str, iterations: i
         for r in tqdm(range(warmup + repeats), desc="http paired c=1", unit="pair", leave=False,
                       disable=not progress):
             t0 = time.perf_counter()
-            response = client.post("/v1/localize", params={"iterations": iterations, "match": "false"}, content=body,
+            response = client.post("/v1/localize", params=localize_params(iterations), content=body,
                                    headers={"content-type": content_type})
             http_ms = (time.perf_counter() - t0) * 1e3
             if response.status_code != 200:

@@ -405,7 +405,7 @@ def _matching(served: Loaded, samples: list[tuple[str, Image.Image]], iterations
     for (name, image), truth in zip(samples, served.manifest.samples):
         result = matched.localize(image, iterations)
         pose = _pose_vector(result.pose)
-        per_sample.append({"image": name, "accepted": result.match.pose is not None, "inliers": result.match.inliers,
+        per_sample.append({"image": name, "accepted": result.match.accepted, "inliers": result.match.inliers,
                            "position_error_m": float(position_error_m(pose[:3], np.array(truth.t))),
                            "orientation_error_deg": float(orientation_error_deg(pose[3:], np.array(truth.q)))})
     return {"iterations": iterations, "cases": [asdict(c) for c in cases], "samples": per_sample,

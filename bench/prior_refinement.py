@@ -118,7 +118,7 @@ def prior_table(localizer: Localizer, images, truth, scenes, rng) -> list[dict[s
             if localizer.matcher is not None:
                 row["matched"] = _medians(np.array([[*r.pose.position_m, *r.pose.quaternion_wxyz] for r in results]),
                                           truth)
-                row["matched"]["accepted_fraction"] = float(np.mean([r.match.pose is not None for r in results]))
+                row["matched"]["accepted_fraction"] = float(np.mean([r.match.accepted for r in results]))
             rows.append(row)
             print(f"prior {distance_m:.1f} m / {angle_deg:4.1f} deg: " + "; ".join(
                 f"{name} {m['position_m']:.3f} m / {m['orientation_deg']:.2f} deg"

@@ -28,7 +28,7 @@ from larpose.data.index import load_split
 from larpose.data.intrinsics import Intrinsics
 from larpose.errors import BundleError
 from larpose.fsio import atomic_write_bytes
-from larpose.pose import orientation_error_deg, quat_to_rotmat, rotmat_to_quat
+from larpose.pose import orientation_error_deg, position_error_m, quat_to_rotmat, rotmat_to_quat
 
 REFERENCE_VIEWS_NAME = "reference_views.npz"
 DESCRIPTOR_BYTES = 128
@@ -128,12 +128,12 @@ def sift(features: int) -> cv2.SIFT:
 
 
 def detect(detector: cv2.SIFT, gray_hw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """((K, 2) float32 keypoint pixel coordinates, (K, 128) uint8 descriptors) of a uint8 image
-    (OpenCV's SIFT rounds its descriptor entries to 0..255 and returns them as float32)."""
+    """((K, 2) float32 keypoint pixel coordinates, (K, 128) float32 descriptors) of a uint8 image.
+    OpenCV's SIFT rounds its descriptor entries to 0..255, so uint8 stores them exactly."""
     keypoints, descriptors = detector.detectAndCompute(gray_hw, None)
     if descriptors is None:
-        return np.zeros((0, 2), np.float32), np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
-    return np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2), descriptors.astype(np.uint8)
+        return np.zeros((0, 2), np.float32), np.zeros((0, DESCRIPTOR_BYTES), np.float32)
+    return np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2), descriptors
 
 
 def select_keyframes(t_n3: np.ndarray, q_n4: np.ndarray, config: KeyframeConfig) -> np.ndarray:
@@ -141,11 +141,9 @@ def select_keyframes(t_n3: np.ndarray, q_n4: np.ndarray, config: KeyframeConfig)
     kept: list[int] = []
     for i in range(len(t_n3)):
         if kept:
-            near = np.linalg.norm(t_n3[kept] - t_n3[i], axis=1) <= config.spacing_m
-            if near.any():
-                close = orientation_error_deg(q_n4[kept][near], np.broadcast_to(q_n4[i], (int(near.sum()), 4)))
-                if (close <= config.spacing_deg).any():
-                    continue
+            near = position_error_m(t_n3[kept], t_n3[i]) <= config.spacing_m
+            if near.any() and (orientation_error_deg(q_n4[kept][near], q_n4[i]) <= config.spacing_deg).any():
+                continue
         kept.append(i)
     return np.array(kept, dtype=np.int64)
 
@@ -186,7 +184,7 @@ def build_reference_views(data_dir: str | Path, scenes: list[str], config: Keyfr
             view_t.append(labels.t[i])
             view_q.append(labels.q[i])
             counts.append(int(valid.sum()))
-            descriptors.append(desc[valid])
+            descriptors.append(desc[valid].astype(np.uint8))
             points.append(xyz[valid].astype(np.float32))
     return ReferenceViews(
         scenes=tuple(scenes), view_scene=np.array(view_scene, np.int64), view_t=np.array(view_t),
@@ -239,6 +237,11 @@ class MatchResult:
     views: tuple[int, ...]
     reason: str | None = None
 
+    @property
+    def accepted(self) -> bool:
+        """Whether the PnP pose replaces the estimate."""
+        return self.pose is not None
+
 
 class Matcher:
     """Refines a pose of a scene by matching a query image against the nearest reference views.
@@ -254,8 +257,8 @@ class Matcher:
         """Ids of the scene's `views` keyframes nearest to the pose (metres + degrees / deg_per_m)."""
         refs = self.references
         ids = np.flatnonzero(refs.view_scene == scene_id)
-        cost = (np.linalg.norm(refs.view_t[ids] - pose_7[:3], axis=1)
-                + orientation_error_deg(refs.view_q[ids], np.broadcast_to(pose_7[3:], (len(ids), 4))) / self.config.deg_per_m)
+        cost = (position_error_m(refs.view_t[ids], pose_7[:3])
+                + orientation_error_deg(refs.view_q[ids], pose_7[3:]) / self.config.deg_per_m)
         return ids[np.argsort(cost, kind="stable")[: self.config.views]]
 
     def refine(self, image: Image.Image, scene_id: int, pose_7: np.ndarray) -> MatchResult:
@@ -267,7 +270,7 @@ class Matcher:
         if image.size != (intrinsics.width, intrinsics.height):
             image = image.resize((intrinsics.width, intrinsics.height), Image.BILINEAR)
         uv, desc = detect(sift(self.config.features), np.asarray(image.convert("L")))
-        return self._solve(uv, desc.astype(np.float32), self.nearest_views(scene_id, np.asarray(pose_7, np.float64)))
+        return self._solve(uv, desc, self.nearest_views(scene_id, np.asarray(pose_7, np.float64)))
 
     def _solve(self, uv_k2: np.ndarray, desc_k128: np.ndarray, views: np.ndarray) -> MatchResult:
         """Ratio-test matches of the query's keypoints in `views`, then PnP RANSAC + LM on the inliers."""

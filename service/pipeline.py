@@ -293,7 +293,7 @@ class Localizer:
             pose_b7 = pose_b7.copy()
             for i in rows:
                 matches[i] = self.matcher.refine(pil_images[i], int(scene_ids[i]), pose_b7[i])
-                if matches[i].pose is not None:
+                if matches[i].accepted:
                     pose_b7[i] = matches[i].pose
             timings.match_ms = (time.perf_counter() - match_start) * 1e3
         timings.total_ms = (time.perf_counter() - start) * 1e3

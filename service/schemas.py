@@ -104,7 +104,7 @@ class MatchOut(_Out):
 
     @classmethod
     def of(cls, match: MatchResult) -> MatchOut:
-        return cls(accepted=match.pose is not None, correspondences=match.correspondences, inliers=match.inliers,
+        return cls(accepted=match.accepted, correspondences=match.correspondences, inliers=match.inliers,
                    views=list(match.views), reason=match.reason)
 
 

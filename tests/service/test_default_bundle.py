@@ -77,7 +77,7 @@ def test_default_bundle_matching_puts_its_samples_closer_than_the_graphs():
     assert manifest.reference_views is not None
     _, graphs = _localize_samples(manifest.default_iterations)
     _, matched = _localize_samples(manifest.default_iterations, match=True)
-    taken = [r.match.pose is not None for _, r in matched]
+    taken = [r.match.accepted for _, r in matched]
     # On the test split PnP is taken for most frames and the median error drops several-fold; on the
     # seven samples at least four must be taken, and the median must at least halve.
     assert sum(taken) >= 4, [r.match.reason for _, r in matched]
