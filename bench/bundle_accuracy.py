@@ -9,8 +9,10 @@ PNG, the bundle's own preprocessing, the scene classified by the APR, N refineme
 manifest's default). Errors against the ground truth come from ``larpose.metrics``, per method in
 the naming of ``training.evaluate.score`` ("apr", "refined_1", ...), so the figures line up with
 the run's torch evaluation; a bundle with reference views adds "matched" (the answered pose after
-matching, ``larpose.matching``) with the fraction of frames whose PnP pose was taken. ``latency_ms`` is ``Localizer.localize``'s own per-stage timing over
-the frames (one run each, after a warm-up), not a load test: see ``larpose bench`` for that.
+matching, ``larpose.matching``) with the fraction of frames whose PnP pose was taken and, of those,
+the fraction off by more than the widest recall threshold (25 cm or 10 deg: a wrong pose taken).
+``latency_ms`` is ``Localizer.localize``'s own per-stage timing over the frames (one run each, after
+a warm-up), not a load test: see ``larpose bench`` for that.
 With ``--compare``, the other bundle is measured the same way and the per-frame distance between
 the two bundles' estimates is reported. Prints a summary and writes JSON; asserts nothing.
 With ``--record``, each measured bundle's own figures replace the ``metrics`` of its manifest
@@ -38,7 +40,7 @@ from larpose.bundle import load_manifest, write_manifest
 from larpose.data.index import load_split
 from larpose.data.labels_csv import SPLITS
 from larpose.data.scene_list import SceneList
-from larpose.metrics import pose_errors, summarize_by_scene
+from larpose.metrics import THRESHOLDS, pose_errors, summarize_by_scene
 from larpose.report.markdown import megabytes
 from service.benchmarking import StageStats
 from service.pipeline import Localizer
@@ -106,8 +108,12 @@ def evaluate_bundle(bundle_dir: str | Path, data_dir: str | Path, split: str = "
         pos, rot = pose_errors(pose[:, :3], pose[:, 3:], labels.t, labels.q)
         methods[name] = summarize_by_scene(labels.scene, pos, rot, scene_order=scene_list.names)
         methods[name]["scene_accuracy"] = float(np.mean(estimates["scene"] == truth))
-    if "match_accepted" in estimates:
-        methods["matched"]["accepted_fraction"] = float(np.mean(estimates["match_accepted"]))
+        if name == "matched":
+            taken = estimates["match_accepted"]
+            off_m, off_deg = THRESHOLDS[-1]
+            off = (pos > off_m) | (rot > off_deg)
+            methods[name]["accepted_fraction"] = float(np.mean(taken))
+            methods[name]["accepted_off_fraction"] = float(np.mean(off[taken])) if taken.any() else 0.0
     return {
         "bundle": {"dir": str(bundle_dir), "bundle_id": manifest.bundle_id, "quantized": manifest.quantized,
                    "graph_bytes": {n: (bundle_dir / g.file).stat().st_size for n, g in manifest.graphs.items()},

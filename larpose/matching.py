@@ -26,6 +26,7 @@ from tqdm import tqdm
 from larpose.bundle import FileSpec, file_spec, load_manifest, write_manifest
 from larpose.data.index import load_split
 from larpose.data.intrinsics import Intrinsics
+from larpose.data.subsets import sample_subset
 from larpose.errors import BundleError
 from larpose.fsio import atomic_write_bytes
 from larpose.pose import orientation_error_deg, position_error_m, quat_to_rotmat, rotmat_to_quat
@@ -40,11 +41,14 @@ class KeyframeConfig:
 
     A training frame becomes a keyframe unless an earlier keyframe of its scene lies within
     `spacing_m` and `spacing_deg` of it (a greedy cover in label order). `features`: SIFT keypoints
-    detected per keyframe; those without depth are dropped."""
+    detected per keyframe; those without depth are dropped. `subset` / `seed`: the frames drawn from
+    (``larpose.data.subsets.sample_subset``, the same draw as ``larpose train --subset --seed``)."""
 
     spacing_m: float = 1.0
     spacing_deg: float = 45.0
     features: int = 500
+    subset: float = 1.0
+    seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -52,7 +56,8 @@ class MatchConfig:
     """The query side. `views`: keyframes matched per query; `deg_per_m`: degrees that weigh as much as
     a metre when ranking keyframes by distance to the estimate; `ratio`: Lowe's ratio test;
     `reprojection_px`: RANSAC inlier threshold at the references' resolution; `min_inliers`: fewer
-    and the estimate is kept."""
+    and the estimate is kept; `max_shift_m`: a PnP pose farther than this from the estimate is refused
+    (on validation most wrong PnP poses are matches to repeated structure, a shelf unit over)."""
 
     views: int = 5
     features: int = 1000
@@ -61,6 +66,7 @@ class MatchConfig:
     reprojection_px: float = 3.0
     ransac_iterations: int = 1000
     min_inliers: int = 15
+    max_shift_m: float = 1.0
     pnp: int = cv2.SOLVEPNP_P3P
     """The solver RANSAC runs on its samples (an OpenCV SOLVEPNP_* flag)."""
 
@@ -117,9 +123,16 @@ class ReferenceViews:
                     view_t=z["view_t"], view_q=z["view_q"], view_start=z["view_start"].astype(np.int64),
                     descriptors=z["descriptors"], points_world=z["points_world"],
                     intrinsics=Intrinsics(int(w), int(h), *rest),
-                    keyframes=KeyframeConfig(*z["keyframes"].tolist()[:2], int(z["keyframes"][2])))
+                    keyframes=_keyframe_config(z["keyframes"].tolist()))
         except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
             raise BundleError(path, f"invalid reference views: {exc}") from None
+
+
+def _keyframe_config(values: list[float]) -> KeyframeConfig:
+    """The stored KeyframeConfig (files written before `subset` and `seed` hold the first three)."""
+    spacing_m, spacing_deg, features, *drawn = values
+    subset, seed = drawn or (1.0, 0)
+    return KeyframeConfig(spacing_m, spacing_deg, int(features), subset, int(seed))
 
 
 def sift(features: int) -> cv2.SIFT:
@@ -163,7 +176,7 @@ def build_reference_views(data_dir: str | Path, scenes: list[str], config: Keyfr
                           ) -> ReferenceViews:
     """Keyframes of `data_dir`'s training split (color and depth PNGs, intrinsics.json) for `scenes`."""
     data_dir = Path(data_dir)
-    labels = load_split(data_dir, "train")
+    labels = sample_subset(load_split(data_dir, "train"), config.subset, config.seed)
     intrinsics = Intrinsics.for_dataset(data_dir)
     detector = sift(config.features)
     view_scene, view_t, view_q, counts, descriptors, points = [], [], [], [0], [], []
@@ -270,10 +283,13 @@ class Matcher:
         if image.size != (intrinsics.width, intrinsics.height):
             image = image.resize((intrinsics.width, intrinsics.height), Image.BILINEAR)
         uv, desc = detect(sift(self.config.features), np.asarray(image.convert("L")))
-        return self._solve(uv, desc, self.nearest_views(scene_id, np.asarray(pose_7, np.float64)))
+        pose_7 = np.asarray(pose_7, np.float64)
+        return self._solve(uv, desc, self.nearest_views(scene_id, pose_7), pose_7[:3])
 
-    def _solve(self, uv_k2: np.ndarray, desc_k128: np.ndarray, views: np.ndarray) -> MatchResult:
-        """Ratio-test matches of the query's keypoints in `views`, then PnP RANSAC + LM on the inliers."""
+    def _solve(self, uv_k2: np.ndarray, desc_k128: np.ndarray, views: np.ndarray, position_m: np.ndarray
+               ) -> MatchResult:
+        """Ratio-test matches of the query's keypoints in `views`, then PnP RANSAC + LM on the inliers;
+        the PnP pose is refused farther than `max_shift_m` from `position_m`."""
         cfg, refs = self.config, self.references
         image_pts, world_pts = [], []
         matcher = cv2.BFMatcher(cv2.NORM_L2)
@@ -302,4 +318,7 @@ class Matcher:
         rvec, tvec = cv2.solvePnPRefineLM(world_n3[inliers[:, 0]], image_n2[inliers[:, 0]], camera, None, rvec, tvec)
         cam_from_world = cv2.Rodrigues(rvec)[0]
         t = -cam_from_world.T @ tvec.ravel()
+        shift_m = float(position_error_m(t, position_m))
+        if shift_m > cfg.max_shift_m:
+            return MatchResult(None, len(image_pts), count, views_t, f"PnP pose {shift_m:.2f} m from the estimate")
         return MatchResult(np.concatenate([t, rotmat_to_quat(cam_from_world.T)]), len(image_pts), count, views_t)

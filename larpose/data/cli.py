@@ -1,11 +1,12 @@
-"""`larpose data synth|index|combine|coverage|map`: render the offline benchmark, index or combine
-7Scenes-layout folders, score their coverage, add a scene map to a bundle."""
+"""`larpose data synth|index|combine|coverage|map|references`: render the offline benchmark, index or
+combine 7Scenes-layout folders, score their coverage, add a scene map or reference views to a bundle."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
+from larpose.argtypes import fraction
 from larpose.matching import KeyframeConfig
 from larpose.synth.plan import SPLIT_ORDER, SynthConfig
 
@@ -100,6 +101,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                             help="a frame within this distance and --spacing-deg of a keyframe is skipped")
     references.add_argument("--spacing-deg", type=float, default=keyframes.spacing_deg)
     references.add_argument("--features", type=int, default=keyframes.features, help="SIFT keypoints per keyframe")
+    references.add_argument("--subset", type=fraction, default=keyframes.subset,
+                            help="draw from this fraction of each scene's training frames (as larpose train --subset)")
+    references.add_argument("--seed", type=int, default=keyframes.seed, help="the subset's seed (as larpose train's)")
     references.add_argument("--overwrite", action="store_true", help="replace the bundle's reference views")
     references.set_defaults(handler=_references)
 
@@ -151,7 +155,8 @@ def _coverage(args: argparse.Namespace) -> int:
 def _references(args: argparse.Namespace) -> int:
     from larpose.matching import add_reference_views
 
-    config = KeyframeConfig(spacing_m=args.spacing_m, spacing_deg=args.spacing_deg, features=args.features)
+    config = KeyframeConfig(spacing_m=args.spacing_m, spacing_deg=args.spacing_deg, features=args.features,
+                            subset=args.subset, seed=args.seed)
     print(add_reference_views(args.bundle, args.dataset_dir, config, overwrite=args.overwrite))
     return 0
 

@@ -13,6 +13,7 @@ pytest.importorskip("torch")
 from bench.bundle_accuracy import evaluate_bundle, main, record_metrics  # noqa: E402
 from larpose.bundle import load_manifest  # noqa: E402
 from larpose.data.index import load_split  # noqa: E402
+from larpose.matching import KeyframeConfig, add_reference_views  # noqa: E402
 from larpose.metrics import pose_errors  # noqa: E402
 
 
@@ -62,3 +63,17 @@ def test_cli_records_and_writes_json(bundle_copy, pipeline_dataset, tmp_path, ca
     result = json.loads(out.read_text())
     assert result["bundle"]["methods"] == load_manifest(bundle_copy).metrics["methods"]
     assert "recorded in" in capsys.readouterr().out
+
+
+def test_matched_counts_the_pnp_poses_taken_and_those_off(bundle_copy, pipeline_dataset):
+    add_reference_views(bundle_copy, pipeline_dataset, KeyframeConfig(spacing_m=0.0, spacing_deg=0.0, features=300))
+    # The smoke APR is near its training frames (within the 1 m gate), far from the test walk's.
+    figures = evaluate_bundle(bundle_copy, pipeline_dataset, split="train", iterations=1)
+    labels = load_split(pipeline_dataset, "train")
+    matched, estimates = figures["methods"]["matched"], figures["estimates"]
+    taken = estimates["match_accepted"]
+    assert matched["accepted_fraction"] == pytest.approx(taken.mean()) and taken.any()
+    # Frames not taken answer the refined pose; those taken answer PnP's, off or not by 25 cm / 10 deg.
+    np.testing.assert_array_equal(estimates["matched"][~taken], estimates["refined_1"][~taken])
+    pos, rot = pose_errors(estimates["matched"][:, :3], estimates["matched"][:, 3:], labels.t, labels.q)
+    assert matched["accepted_off_fraction"] == pytest.approx(((pos > 0.25) | (rot > 10))[taken].mean())

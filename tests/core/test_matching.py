@@ -7,6 +7,7 @@ from PIL import Image
 
 from larpose.bundle import load_manifest
 from larpose.data.index import load_split
+from larpose.data.subsets import sample_subset
 from larpose.errors import BundleError
 from larpose.matching import (
     KeyframeConfig,
@@ -79,6 +80,33 @@ def test_unseen_views_are_refined_where_pnp_is_taken(pipeline_dataset, scenes, r
     # those taken land far closer than the 0.3 m / 10 deg start.
     assert len(errors) >= 6
     assert np.median(errors[:, 0]) < 0.1 and np.median(errors[:, 1]) < 3.0
+
+
+def test_a_pnp_pose_far_from_the_estimate_is_refused(pipeline_dataset, scenes, references, rng):
+    labels = load_split(pipeline_dataset, "train")
+    truth = np.concatenate([labels.t[0], labels.q[0]])
+    start = truth + np.array([0.3, 0, 0, 0, 0, 0, 0])
+    with Image.open(pipeline_dataset / labels.img_path[0]) as image:
+        image = image.convert("RGB")
+    scene_id = scenes.index(labels.scene[0])
+    taken = Matcher(references, MatchConfig(views=3)).refine(image, scene_id, start)
+    assert taken.accepted and position_error_m(taken.pose[:3], truth[:3]) < 0.05
+    # The same PnP pose lies 0.3 m from the estimate: a 0.2 m gate refuses it, keeping the estimate.
+    refused = Matcher(references, MatchConfig(views=3, max_shift_m=0.2)).refine(image, scene_id, start)
+    assert not refused.accepted and refused.inliers == taken.inliers
+    assert refused.reason.startswith("PnP pose 0.") and refused.reason.endswith("m from the estimate")
+
+
+def test_a_subset_draws_its_keyframes_from_the_training_runs_frames(pipeline_dataset, scenes, references, tmp_path):
+    config = KeyframeConfig(spacing_m=0.0, spacing_deg=0.0, features=300, subset=0.5, seed=3)
+    half = build_reference_views(pipeline_dataset, scenes, config)
+    drawn = sample_subset(load_split(pipeline_dataset, "train"), 0.5, 3)
+    # Every frame is a keyframe, so the views are exactly the subset's frames (larpose train's draw).
+    np.testing.assert_array_equal(half.view_t, drawn.t)
+    assert len(half.view_t) < len(references.view_t)
+    path = tmp_path / "half.npz"
+    path.write_bytes(half.to_bytes())
+    assert ReferenceViews.read(path).keyframes == config
 
 
 def test_other_aspect_ratio_keeps_the_estimate(references):
