@@ -17,6 +17,7 @@ import zipfile
 import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 import cv2
 import numpy as np
@@ -33,6 +34,10 @@ from larpose.pose import orientation_error_deg, position_error_m, quat_to_rotmat
 
 REFERENCE_VIEWS_NAME = "reference_views.npz"
 DESCRIPTOR_BYTES = 128
+MatchRefusal = Literal["other_aspect_ratio", "too_few_correspondences", "too_few_inliers", "far_from_estimate"]
+"""Why a PnP pose was not taken: the image's aspect ratio is not the references'; fewer ratio-test
+matches than `min_inliers`; fewer RANSAC inliers; the pose lies over `max_shift_m` from the estimate."""
+MATCH_REFUSALS: tuple[str, ...] = get_args(MatchRefusal)
 
 
 @dataclass(frozen=True)
@@ -248,7 +253,7 @@ class MatchResult:
     correspondences: int
     inliers: int
     views: tuple[int, ...]
-    reason: str | None = None
+    reason: MatchRefusal | None = None
 
     @property
     def accepted(self) -> bool:
@@ -278,8 +283,7 @@ class Matcher:
         """PnP pose of `image` (RGB, the references' aspect ratio) from keyframes near `pose_7`."""
         intrinsics = self.references.intrinsics
         if image.width * intrinsics.height != image.height * intrinsics.width:
-            return MatchResult(None, 0, 0, (), f"image {image.width}x{image.height} has another aspect ratio "
-                                                f"than the reference views' {intrinsics.width}x{intrinsics.height}")
+            return MatchResult(None, 0, 0, (), "other_aspect_ratio")
         if image.size != (intrinsics.width, intrinsics.height):
             image = image.resize((intrinsics.width, intrinsics.height), Image.BILINEAR)
         uv, desc = detect(sift(self.config.features), np.asarray(image.convert("L")))
@@ -305,7 +309,7 @@ class Matcher:
                     world_pts.append(refs.points_world[start + pair[0].trainIdx])
         views_t = tuple(int(v) for v in views)
         if len(image_pts) < max(cfg.min_inliers, 4):
-            return MatchResult(None, len(image_pts), 0, views_t, "too few correspondences")
+            return MatchResult(None, len(image_pts), 0, views_t, "too_few_correspondences")
         image_n2 = np.array(image_pts, np.float64)
         world_n3 = np.array(world_pts, np.float64)
         camera = refs.intrinsics.K()
@@ -314,11 +318,10 @@ class Matcher:
             reprojectionError=cfg.reprojection_px, flags=cfg.pnp)
         count = 0 if inliers is None else len(inliers)
         if not ok or count < cfg.min_inliers:
-            return MatchResult(None, len(image_pts), count, views_t, "too few inliers")
+            return MatchResult(None, len(image_pts), count, views_t, "too_few_inliers")
         rvec, tvec = cv2.solvePnPRefineLM(world_n3[inliers[:, 0]], image_n2[inliers[:, 0]], camera, None, rvec, tvec)
         cam_from_world = cv2.Rodrigues(rvec)[0]
         t = -cam_from_world.T @ tvec.ravel()
-        shift_m = float(position_error_m(t, position_m))
-        if shift_m > cfg.max_shift_m:
-            return MatchResult(None, len(image_pts), count, views_t, f"PnP pose {shift_m:.2f} m from the estimate")
+        if position_error_m(t, position_m) > cfg.max_shift_m:
+            return MatchResult(None, len(image_pts), count, views_t, "far_from_estimate")
         return MatchResult(np.concatenate([t, rotmat_to_quat(cam_from_world.T)]), len(image_pts), count, views_t)

@@ -12,7 +12,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from larpose.bundle import BundleManifest
-from larpose.matching import MatchResult
+from larpose.matching import MatchConfig, MatchRefusal, MatchResult
 from service.pipeline import ConvergenceRule, LocalizationResult, Pose, RefineStep
 from service.telemetry import MemoryUsage
 
@@ -100,7 +100,10 @@ class MatchOut(_Out):
     correspondences: int = Field(ge=0, description="2D-3D matches that passed the ratio test")
     inliers: int = Field(ge=0, description="RANSAC inliers of the PnP pose")
     views: list[int] = Field(description="ids of the keyframes matched, nearest to the refined pose first")
-    reason: str | None = Field(description="why the pose was not taken; null when accepted")
+    reason: MatchRefusal | None = Field(
+        description="why the pose was not taken, null when accepted: the image's aspect ratio is not the "
+        "references'; too few ratio-test matches; too few RANSAC inliers; the PnP pose lies more than "
+        f"{MatchConfig().max_shift_m:g} m from the refined estimate (most often a match to repeated structure)")
 
     @classmethod
     def of(cls, match: MatchResult) -> MatchOut:

@@ -18,9 +18,9 @@ import psutil
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest, multiprocess
 from prometheus_client.process_collector import ProcessCollector
 
+from larpose.matching import MATCH_REFUSALS, MatchResult
 from service.pipeline import StageTimings
 
-STAGES = ("decode", "preprocess", "apr", "image_encode", "refine", "total")
 _LATENCY_BUCKETS_S = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 
 
@@ -56,6 +56,12 @@ class ServiceMetrics:
             "per-request stage latency; 'refine' is observed once per iteration",
             ("stage",), buckets=_LATENCY_BUCKETS_S, registry=self.registry,
         )
+        self.match_outcomes = Counter(
+            "larpose_match_outcomes", "refinements by matching, by outcome: 'taken' or why the PnP pose was not",
+            ("outcome",), registry=self.registry,
+        )
+        for outcome in ("taken", *MATCH_REFUSALS):
+            self.match_outcomes.labels(outcome)
         self.rejections = Counter(
             "larpose_rejections", "requests answered with a problem document, by its code",
             ("reason",), registry=self.registry,
@@ -91,6 +97,11 @@ class ServiceMetrics:
         if timings.match_ms is not None:
             stage.labels("match").observe(timings.match_ms / 1e3)
         stage.labels("total").observe((decode_ms + timings.total_ms) / 1e3)
+
+    def observe_match(self, match: MatchResult | None) -> None:
+        """One image's matching outcome (nothing when it was not matched)."""
+        if match is not None:
+            self.match_outcomes.labels(match.reason or "taken").inc()
 
 
 @dataclass(frozen=True)

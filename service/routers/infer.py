@@ -95,6 +95,8 @@ async def _infer(name: str, version: str | None, request: Request, service: Serv
 
     results, decode_ms = await service.run_inference(work)
     service.metrics.observe_stages(results[0].timings, decode_ms)
+    for result in results:
+        service.metrics.observe_match(result.match)
     values = {
         "pose": np.array([_vector(r.pose) for r in results]),
         "apr_pose": np.array([_vector(r.apr_pose) for r in results]),

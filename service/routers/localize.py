@@ -60,6 +60,7 @@ async def localize(
 
     result, decode_ms = await service.run_inference(work)
     service.metrics.observe_stages(result.timings, decode_ms)
+    service.metrics.observe_match(result.match)
     return LocalizeResponse.of(
         result, request_id, localizer.manifest.bundle_id, decode_ms, memory_usage(localizer.bundle_bytes), trace,
         localizer.convergence,

@@ -242,7 +242,7 @@ function facts(result, truth) {
     const m = result.match;
     rows.push(["Matching", m.accepted
       ? `PnP pose taken: ${m.inliers} inliers of ${m.correspondences} matches, keyframes ${m.views.join(", ")}`
-      : `not taken (${m.reason}): the refined pose stands`]);
+      : `not taken (${m.reason.replaceAll("_", " ")}): the refined pose stands`]);
   }
   if (truth) {
     const d = Math.hypot(...result.pose.position_m.map((v, i) => v - truth.t[i]));

@@ -94,7 +94,7 @@ def test_a_pnp_pose_far_from_the_estimate_is_refused(pipeline_dataset, scenes, r
     # The same PnP pose lies 0.3 m from the estimate: a 0.2 m gate refuses it, keeping the estimate.
     refused = Matcher(references, MatchConfig(views=3, max_shift_m=0.2)).refine(image, scene_id, start)
     assert not refused.accepted and refused.inliers == taken.inliers
-    assert refused.reason.startswith("PnP pose 0.") and refused.reason.endswith("m from the estimate")
+    assert refused.reason == "far_from_estimate"
 
 
 def test_a_subset_draws_its_keyframes_from_the_training_runs_frames(pipeline_dataset, scenes, references, tmp_path):
@@ -111,7 +111,7 @@ def test_a_subset_draws_its_keyframes_from_the_training_runs_frames(pipeline_dat
 
 def test_other_aspect_ratio_keeps_the_estimate(references):
     result = Matcher(references).refine(Image.new("RGB", (64, 64)), 0, np.array([0, 0, 0, 1.0, 0, 0, 0]))
-    assert result.pose is None and "aspect ratio" in result.reason
+    assert result.pose is None and result.reason == "other_aspect_ratio"
 
 
 def test_reference_views_round_trip_and_reject_a_damaged_file(references, tmp_path):

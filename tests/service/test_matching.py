@@ -1,6 +1,7 @@
 """Refinement by matching in the service: the Localizer's match stage and POST /v1/localize's `match`,
 on the smoke-trained pipeline bundle with reference views of its rendered training walks."""
 
+import base64
 import shutil
 
 import numpy as np
@@ -11,7 +12,7 @@ from larpose.data.index import load_split
 from larpose.matching import KeyframeConfig, add_reference_views
 from larpose.pose import perturb_pose, position_error_m
 from service.pipeline import Localizer
-from tests.service.conftest import encode_image, make_settings, running_app
+from tests.service.conftest import encode_image, make_settings, metric_samples, running_app
 
 pytestmark = pytest.mark.anyio
 
@@ -71,6 +72,27 @@ async def test_localize_route_reports_the_match(matched_bundle, training_frame):
                                     files={"image": ("q.png", png, "image/png")})
         assert off.status_code == 200 and off.json()["match"] is None and off.json()["timing_ms"]["match_ms"] is None
         np.testing.assert_allclose(off.json()["pose"]["position_m"], start[:3], atol=1e-6)
+        square = await app.client.post("/v1/localize", params={"iterations": 0},
+                                       files={"image": ("q.png", encode_image(np.asarray(image)[:, :72]), "image/png")})
+        assert square.status_code == 200 and square.json()["match"]["reason"] == "other_aspect_ratio"
+        outcomes = {labels[0][1]: value for (name, labels), value in
+                    metric_samples((await app.client.get("/metrics")).text).items()
+                    if name == "larpose_match_outcomes_total"}
+        # One taken, one refused; match=false is not counted; every outcome is listed from the start.
+        assert outcomes == {"taken": 1, "other_aspect_ratio": 1, "too_few_correspondences": 0, "too_few_inliers": 0,
+                            "far_from_estimate": 0}
+
+
+async def test_inference_protocol_batches_count_each_images_match(matched_bundle, training_frame):
+    image = np.asarray(training_frame[0])
+    pngs = [base64.b64encode(encode_image(a)).decode() for a in (image, image[:, :72])]
+    async with running_app(make_settings(matched_bundle)) as app:
+        r = await app.client.post("/v2/models/larpose/infer", json={
+            "inputs": [{"name": "image", "datatype": "BYTES", "shape": [2], "data": pngs}]})
+        assert r.status_code == 200, r.text
+        samples = metric_samples((await app.client.get("/metrics")).text)
+    assert samples[("larpose_match_outcomes_total", (("outcome", "other_aspect_ratio"),))] == 1
+    assert sum(v for (name, _), v in samples.items() if name == "larpose_match_outcomes_total") == 2
 
 
 async def test_match_true_without_reference_views_is_a_problem(shared_app, sample_png):
