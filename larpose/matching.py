@@ -6,7 +6,8 @@ pose and its SIFT keypoints (uint8 descriptors) lifted to world points by the fr
 query, the keyframes nearest to the current estimate (metres + degrees / ``deg_per_m``) are
 matched (Lowe's ratio test); their 2D-3D correspondences go through ``cv2.solvePnPRansac`` and a
 Levenberg-Marquardt refit on the inliers. The PnP pose replaces the estimate only with at least
-``min_inliers`` inliers; otherwise the estimate stands and the result says why. Torch-free.
+``min_inliers`` inliers and within ``max_shift_m`` of it; otherwise the estimate stands and the
+result says why. Torch-free.
 """
 
 from __future__ import annotations
