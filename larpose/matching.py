@@ -4,10 +4,10 @@ then PnP + RANSAC (OpenCV), the structure-based step of hierarchical localizatio
 A bundle's ``reference_views.npz`` holds, per scene, keyframes of the training walks: each one's
 pose and its SIFT keypoints (uint8 descriptors) lifted to world points by the frame's depth. For a
 query, the keyframes nearest to the current estimate (metres + degrees / ``deg_per_m``) are
-matched (Lowe's ratio test); their 2D-3D correspondences go through ``cv2.solvePnPRansac`` and a
-Levenberg-Marquardt refit on the inliers. The PnP pose replaces the estimate only with at least
-``min_inliers`` inliers and within ``max_shift_m`` of it; otherwise the estimate stands and the
-result says why. Torch-free.
+matched (Lowe's ratio test); their 2D-3D correspondences go through ``cv2.solvePnPRansac`` (USAC,
+with local optimisation) and a Levenberg-Marquardt refit on the inliers. The PnP pose replaces the
+estimate only with at least ``min_inliers`` inliers and within ``max_shift_m`` of it; otherwise the
+estimate stands and the result says why. Torch-free.
 """
 
 from __future__ import annotations
@@ -73,8 +73,9 @@ class MatchConfig:
     ransac_iterations: int = 1000
     min_inliers: int = 15
     max_shift_m: float = 1.0
-    pnp: int = cv2.SOLVEPNP_P3P
-    """The solver RANSAC runs on its samples (an OpenCV SOLVEPNP_* flag)."""
+    pnp: int = cv2.USAC_DEFAULT
+    """The robust estimator ``cv2.solvePnPRansac`` runs: an OpenCV USAC method (USAC_DEFAULT: RANSAC
+    with local optimisation) or, for the classic RANSAC, the minimal solver's SOLVEPNP_* flag."""
 
 
 @dataclass(frozen=True)

@@ -96,7 +96,7 @@ class TraceStepOut(_Out):
 class MatchOut(_Out):
     """Refinement by matching against the bundle's reference views (larpose.matching)."""
 
-    accepted: bool = Field(description="whether the PnP pose was taken as `pose` (enough RANSAC inliers)")
+    accepted: bool = Field(description="whether the PnP pose was taken as `pose` (enough inliers, near the estimate)")
     correspondences: int = Field(ge=0, description="2D-3D matches that passed the ratio test")
     inliers: int = Field(ge=0, description="RANSAC inliers of the PnP pose")
     views: list[int] = Field(description="ids of the keyframes matched, nearest to the refined pose first")
