@@ -66,6 +66,9 @@ class MatchConfig:
     (on validation most wrong PnP poses are matches to repeated structure, a shelf unit over)."""
 
     views: int = 5
+    fallback_views: int = 10
+    """Keyframes matched when the nearest `views` give too few correspondences or inliers (the same
+    query keypoints, their matches kept); at most `views`: no second try."""
     features: int = 1000
     deg_per_m: float = 30.0
     ratio: float = 0.8
@@ -273,13 +276,13 @@ class Matcher:
         self.references = references
         self.config = config
 
-    def nearest_views(self, scene_id: int, pose_7: np.ndarray) -> np.ndarray:
-        """Ids of the scene's `views` keyframes nearest to the pose (metres + degrees / deg_per_m)."""
+    def nearest_views(self, scene_id: int, pose_7: np.ndarray, count: int) -> np.ndarray:
+        """Ids of the scene's `count` keyframes nearest to the pose (metres + degrees / deg_per_m)."""
         refs = self.references
         ids = np.flatnonzero(refs.view_scene == scene_id)
         cost = (position_error_m(refs.view_t[ids], pose_7[:3])
                 + orientation_error_deg(refs.view_q[ids], pose_7[3:]) / self.config.deg_per_m)
-        return ids[np.argsort(cost, kind="stable")[: self.config.views]]
+        return ids[np.argsort(cost, kind="stable")[:count]]
 
     def refine(self, image: Image.Image, scene_id: int, pose_7: np.ndarray) -> MatchResult:
         """PnP pose of `image` (RGB, the references' aspect ratio) from keyframes near `pose_7`."""
@@ -288,15 +291,21 @@ class Matcher:
             return MatchResult(None, 0, 0, (), "other_aspect_ratio")
         if image.size != (intrinsics.width, intrinsics.height):
             image = image.resize((intrinsics.width, intrinsics.height), Image.BILINEAR)
-        uv, desc = detect(sift(self.config.features), np.asarray(image.convert("L")))
+        cfg = self.config
+        uv, desc = detect(sift(cfg.features), np.asarray(image.convert("L")))
         pose_7 = np.asarray(pose_7, np.float64)
-        return self._solve(uv, desc, self.nearest_views(scene_id, pose_7), pose_7[:3])
+        ranked = self.nearest_views(scene_id, pose_7, max(cfg.views, cfg.fallback_views))
+        image_pts, world_pts = self._match(uv, desc, ranked[: cfg.views])
+        result = self._solve(image_pts, world_pts, ranked[: cfg.views], pose_7[:3])
+        if result.reason in ("too_few_correspondences", "too_few_inliers") and len(ranked) > cfg.views:
+            more_image, more_world = self._match(uv, desc, ranked[cfg.views:])
+            result = self._solve(image_pts + more_image, world_pts + more_world, ranked, pose_7[:3])
+        return result
 
-    def _solve(self, uv_k2: np.ndarray, desc_k128: np.ndarray, views: np.ndarray, position_m: np.ndarray
-               ) -> MatchResult:
-        """Ratio-test matches of the query's keypoints in `views`, then PnP RANSAC + LM on the inliers;
-        the PnP pose is refused farther than `max_shift_m` from `position_m`."""
-        cfg, refs = self.config, self.references
+    def _match(self, uv_k2: np.ndarray, desc_k128: np.ndarray, views: np.ndarray
+               ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """(image points, world points) of the query's ratio-test matches in `views`."""
+        refs = self.references
         image_pts, world_pts = [], []
         matcher = cv2.BFMatcher(cv2.NORM_L2)
         for view in views:
@@ -306,9 +315,16 @@ class Matcher:
             # float32 per view, not for the whole map: OpenCV matches float32 ~7x faster than uint8, and
             # the map stays uint8 in memory (a quarter of the RSS)
             for pair in matcher.knnMatch(desc_k128, refs.descriptors[start:stop].astype(np.float32), k=2):
-                if len(pair) == 2 and pair[0].distance < cfg.ratio * pair[1].distance:
+                if len(pair) == 2 and pair[0].distance < self.config.ratio * pair[1].distance:
                     image_pts.append(uv_k2[pair[0].queryIdx])
                     world_pts.append(refs.points_world[start + pair[0].trainIdx])
+        return image_pts, world_pts
+
+    def _solve(self, image_pts: list[np.ndarray], world_pts: list[np.ndarray], views: np.ndarray,
+               position_m: np.ndarray) -> MatchResult:
+        """PnP (robust, then LM on the inliers) from the 2D-3D matches; the pose is refused farther
+        than `max_shift_m` from `position_m`."""
+        cfg, refs = self.config, self.references
         views_t = tuple(int(v) for v in views)
         if len(image_pts) < max(cfg.min_inliers, 4):
             return MatchResult(None, len(image_pts), 0, views_t, "too_few_correspondences")

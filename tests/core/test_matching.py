@@ -97,6 +97,27 @@ def test_a_pnp_pose_far_from_the_estimate_is_refused(pipeline_dataset, scenes, r
     assert refused.reason == "far_from_estimate"
 
 
+def test_too_few_matches_retry_with_more_views(pipeline_dataset, scenes, references, rng):
+    labels = load_split(pipeline_dataset, "test")
+    once, twice = Matcher(references, MatchConfig(views=2, fallback_views=0)), Matcher(references, MatchConfig(views=2))
+    gained = 0
+    for i in range(len(labels)):
+        start = perturb_pose(np.concatenate([labels.t[i], labels.q[i]])[None], 0.3, 10.0, rng)[0]
+        with Image.open(pipeline_dataset / labels.img_path[i]) as image:
+            image = image.convert("RGB")
+        scene_id = scenes.index(labels.scene[i])
+        first, second = once.refine(image, scene_id, start), twice.refine(image, scene_id, start)
+        assert second.views[:2] == first.views
+        if first.reason in ("too_few_correspondences", "too_few_inliers"):
+            # The second try keeps the first's matches and adds the next keyframes'.
+            in_scene = int(np.sum(references.view_scene == scene_id))
+            assert len(second.views) == min(10, in_scene) and second.correspondences >= first.correspondences
+            gained += second.accepted
+        else:
+            assert second.views == first.views and second.inliers == first.inliers
+    assert gained >= 1
+
+
 def test_a_subset_draws_its_keyframes_from_the_training_runs_frames(pipeline_dataset, scenes, references, tmp_path):
     config = KeyframeConfig(spacing_m=0.0, spacing_deg=0.0, features=300, subset=0.5, seed=3)
     half = build_reference_views(pipeline_dataset, scenes, config)
