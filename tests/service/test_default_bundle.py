@@ -78,10 +78,10 @@ def test_default_bundle_matching_puts_its_samples_closer_than_the_graphs():
     _, graphs = _localize_samples(manifest.default_iterations)
     _, matched = _localize_samples(manifest.default_iterations, match=True)
     taken = np.array([r.match.accepted for _, r in matched])
-    # On the test split PnP is taken for 81 % of the frames; of the seven samples three are (cafe and
-    # pharmacy find too few inliers; entrance and stairs are refused by the 1 m gate). Those taken
-    # land within centimetres of the truth, from the graphs' 0.2-0.5 m.
-    assert taken.sum() >= 3, [r.match.reason for _, r in matched]
+    # On the test split PnP is taken for 86 % of the frames; of the seven samples five are (entrance's
+    # right pose and stairs' wrong one are refused by the 1 m gate). Those taken land within
+    # centimetres of the truth, from the graphs' 0.2-0.9 m.
+    assert taken.sum() >= 4, [r.match.reason for _, r in matched]
     assert np.all(_position_errors(matched)[taken] < 0.1)
     assert np.all(_position_errors(graphs)[taken] > 0.1)
     for (_, g), (_, m), took in zip(graphs, matched, taken):
