@@ -82,7 +82,7 @@ def test_unseen_views_are_refined_where_pnp_is_taken(pipeline_dataset, scenes, r
     assert np.median(errors[:, 0]) < 0.1 and np.median(errors[:, 1]) < 3.0
 
 
-def test_a_pnp_pose_far_from_the_estimate_is_refused(pipeline_dataset, scenes, references, rng):
+def test_a_pnp_pose_far_from_the_estimate_is_refused(pipeline_dataset, scenes, references):
     labels = load_split(pipeline_dataset, "train")
     truth = np.concatenate([labels.t[0], labels.q[0]])
     start = truth + np.array([0.3, 0, 0, 0, 0, 0, 0])
