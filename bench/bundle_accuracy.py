@@ -2,7 +2,8 @@
 a second bundle of the same models (int8 against float32).
 
     python -m bench.bundle_accuracy BUNDLE --data DIR [--split test] [--iterations N]
-                                    [--compare OTHER_BUNDLE] [--threads T] [--out FILE.json] [--record]
+                                    [--compare OTHER_BUNDLE] [--threads T] [--out FILE.json]
+                                    [--record [--keep-baselines]] [--baselines CACHE_DIR]
 
 Every frame of the split goes through the service's ``Localizer`` (the image decoded from its
 PNG, the bundle's own preprocessing, the scene classified by the APR, N refinements, N = the
@@ -16,7 +17,8 @@ a warm-up), not a load test: see ``larpose bench`` for that.
 With ``--compare``, the other bundle is measured the same way and the per-frame distance between
 the two bundles' estimates is reported. Prints a summary and writes JSON; asserts nothing.
 With ``--record``, each measured bundle's own figures replace the ``metrics`` of its manifest
-(``record_metrics``), so an int8 bundle reports what int8 measured, not its float32 parent's.
+(``record_metrics``), so an int8 bundle reports what int8 measured, not its float32 parent's;
+``--keep-baselines`` carries over the baseline rows it already holds for the same split.
 With ``--baselines CACHE_DIR`` (needs the train extra), the baselines of ``training.retrieval``
 (chance in the bundle's estimated scene, retrieval top-1/top-k, the oracle nearest view; the
 training split as database, descriptors cached under CACHE_DIR) join the methods, so a manifest
@@ -134,14 +136,29 @@ def _baselines(cache_dir: Path, data_dir: Path, split: str, scene_list: SceneLis
     return baseline_poses(Path(cache_dir), data_dir, split, frames, train, scene_est)
 
 
-def record_metrics(bundle_dir: str | Path, figures: dict[str, Any]) -> Path:
+def record_metrics(bundle_dir: str | Path, figures: dict[str, Any], keep_baselines: bool = False) -> Path:
     """Write `figures` (``evaluate_bundle`` of this bundle) into its manifest's ``metrics``,
-    atomically; the graphs, checksums and bundle_id stay as they are. Returns the manifest path."""
+    atomically; the graphs, checksums and bundle_id stay as they are. With `keep_baselines`, the
+    baseline rows the manifest already holds for the same split and frame count are carried over
+    where `figures` has none (they depend on the training frames and the APR's scene, not on what
+    changed since, e.g. the reference views); ``metrics["carried_over"]`` names them. Returns the
+    manifest path."""
     bundle_dir = Path(bundle_dir)
     manifest = load_manifest(bundle_dir, verify=True)
     if figures["bundle"]["bundle_id"] != manifest.bundle_id:
         raise ValueError(f"figures of bundle {figures['bundle']['bundle_id']} cannot be recorded in "
                          f"{bundle_dir} ({manifest.bundle_id})")
+    methods = dict(figures["methods"])
+    carried = []
+    if keep_baselines:
+        from training.retrieval import BASELINES
+
+        old = manifest.metrics or {}
+        if (old.get("split"), old.get("frames")) != (figures["split"], figures["frames"]):
+            raise ValueError(f"{bundle_dir}'s metrics are not of the {figures['split']} split's "
+                             f"{figures['frames']} frames: no baselines to keep")
+        carried = [name for name in BASELINES if name in old["methods"] and name not in methods]
+        methods |= {name: old["methods"][name] for name in carried}
     precision = "int8" if manifest.quantized else "float32"
     metrics = {
         "source": f"bench.bundle_accuracy: this bundle under onnxruntime ({precision}, "
@@ -150,8 +167,10 @@ def record_metrics(bundle_dir: str | Path, figures: dict[str, Any]) -> Path:
         "dataset": figures["dataset"],
         "frames": figures["frames"],
         "iterations": figures["iterations"],
-        "methods": figures["methods"],
+        "methods": methods,
     }
+    if carried:
+        metrics["carried_over"] = carried
     return write_manifest(bundle_dir, manifest.model_copy(update={"metrics": metrics}))
 
 
@@ -192,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="write each bundle's own figures into its manifest's metrics")
     parser.add_argument("--baselines", type=Path, default=None, metavar="CACHE_DIR",
                         help="add chance, retrieval and oracle rows (descriptors cached in CACHE_DIR/cache)")
+    parser.add_argument("--keep-baselines", action="store_true",
+                        help="with --record: keep the manifest's baseline rows of the same split")
     args = parser.parse_args(argv)
 
     runs = {"bundle": evaluate_bundle(args.bundle, args.data, args.split, args.iterations, args.threads,
@@ -211,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{d['max_orientation_deg']:.3f} deg")
     if args.record:
         for name, figures in runs.items():
-            print(f"recorded in {record_metrics(figures['bundle']['dir'], figures)}")
+            print(f"recorded in {record_metrics(figures['bundle']['dir'], figures, args.keep_baselines)}")
     write_or_print_json(args.out, result)
     return 0
 

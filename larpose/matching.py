@@ -2,7 +2,9 @@
 then PnP + RANSAC (OpenCV), the structure-based step of hierarchical localization (hloc).
 
 A bundle's ``reference_views.npz`` holds, per scene, keyframes of the training walks: each one's
-pose and its SIFT keypoints (uint8 descriptors) lifted to world points by the frame's depth. For a
+pose and its SIFT keypoints lifted to world points by the frame's depth (stored compactly: the
+descriptors as uint8 codes of their leading principal components, ``DescriptorCode``; the points as
+int16 millimetres from their keyframe's camera). For a
 query, the keyframes nearest to the current estimate (metres + degrees / ``deg_per_m``) are
 matched (Lowe's ratio test); their 2D-3D correspondences go through ``cv2.solvePnPRansac`` (USAC,
 with local optimisation) and a Levenberg-Marquardt refit on the inliers. The PnP pose replaces the
@@ -35,6 +37,8 @@ from larpose.pose import orientation_error_deg, position_error_m, quat_to_rotmat
 
 REFERENCE_VIEWS_NAME = "reference_views.npz"
 DESCRIPTOR_BYTES = 128
+POINT_UNIT_M = 1e-3
+"""Stored points are int16 multiples of this from their keyframe's camera centre (so within 32.7 m)."""
 MatchRefusal = Literal["other_aspect_ratio", "too_few_correspondences", "too_few_inliers", "far_from_estimate"]
 """Why a PnP pose was not taken: the image's aspect ratio is not the references'; fewer ratio-test
 matches than `min_inliers`; fewer RANSAC inliers; the pose lies over `max_shift_m` from the estimate."""
@@ -47,14 +51,17 @@ class KeyframeConfig:
 
     A training frame becomes a keyframe unless an earlier keyframe of its scene lies within
     `spacing_m` and `spacing_deg` of it (a greedy cover in label order). `features`: SIFT keypoints
-    detected per keyframe; those without depth are dropped. `subset` / `seed`: the frames drawn from
-    (``larpose.data.subsets.sample_subset``, the same draw as ``larpose train --subset --seed``)."""
+    detected per keyframe; those without depth (or over 32.7 m from the camera) are dropped.
+    `subset` / `seed`: the frames drawn from (``larpose.data.subsets.sample_subset``, the same draw
+    as ``larpose train --subset --seed``). `descriptor_dims`: principal components kept per
+    descriptor, one byte each (``DescriptorCode``); 128 stores SIFT as it is."""
 
-    spacing_m: float = 1.0
+    spacing_m: float = 0.5
     spacing_deg: float = 45.0
     features: int = 500
     subset: float = 1.0
     seed: int = 0
+    descriptor_dims: int = 32
 
 
 @dataclass(frozen=True)
@@ -82,13 +89,60 @@ class MatchConfig:
 
 
 @dataclass(frozen=True)
+class DescriptorCode:
+    """SIFT descriptors as one byte per principal component: a descriptor d is coded as
+    ``round(((d - mean) @ basis - offset) / step)``, each dimension clipped to 0..255 (offset and step
+    span the map's 0.1-99.9th percentiles). Matching compares projected query descriptors with
+    decoded codes under L2, as it would raw SIFT."""
+
+    mean: np.ndarray
+    """(128,) float32"""
+    basis: np.ndarray
+    """(128, D) float32, orthonormal columns, leading components first"""
+    offset: np.ndarray
+    """(D,) float32"""
+    step: np.ndarray
+    """(D,) float32"""
+
+    @classmethod
+    def fit(cls, descriptors_f128: np.ndarray, dims: int) -> DescriptorCode:
+        """The `dims` leading principal components of the descriptors and their coded range."""
+        data = descriptors_f128.astype(np.float64)
+        mean = data.mean(axis=0)
+        _, vectors = np.linalg.eigh(np.cov(data - mean, rowvar=False))
+        basis = vectors[:, ::-1][:, :dims]
+        low, high = np.percentile((data - mean) @ basis, [0.1, 99.9], axis=0)
+        return cls(mean.astype(np.float32), basis.astype(np.float32), low.astype(np.float32),
+                   (np.maximum(high - low, 1e-6) / 255).astype(np.float32))
+
+    def project(self, descriptors_f128: np.ndarray) -> np.ndarray:
+        """(K, D) float32 coordinates of (K, 128) descriptors."""
+        return (descriptors_f128.astype(np.float32) - self.mean) @ self.basis
+
+    def encode(self, descriptors_f128: np.ndarray) -> np.ndarray:
+        """(K, D) uint8 codes."""
+        return np.clip(np.rint((self.project(descriptors_f128) - self.offset) / self.step), 0, 255).astype(np.uint8)
+
+    def decode(self, codes_kd: np.ndarray) -> np.ndarray:
+        """(K, D) float32 coordinates of codes."""
+        return codes_kd.astype(np.float32) * self.step + self.offset
+
+
+def _points_from_offsets(view_t: np.ndarray, view_start: np.ndarray, offset_units: np.ndarray) -> np.ndarray:
+    """(F, 3) float32 world points from int16 offsets (`POINT_UNIT_M`) to their keyframes' centres."""
+    owner = np.repeat(np.arange(len(view_t)), np.diff(view_start))
+    return (view_t[owner] + offset_units.astype(np.float64) * POINT_UNIT_M).astype(np.float32)
+
+
+@dataclass(frozen=True)
 class ReferenceViews:
     """Keyframes of every scene, their features concatenated.
 
     scenes: scene names (index = scene id, as the bundle's). view_scene (V,) int64; view_t (V, 3),
     view_q (V, 4) float64 camera-to-world poses; view_start (V + 1,) int64 offsets into the feature
-    arrays; descriptors (F, 128) uint8 SIFT; points_world (F, 3) float32 metres. intrinsics: the
-    references' camera (queries are assumed to share it, resized)."""
+    arrays; descriptors (F, D) uint8: codes of `code`, or SIFT itself (D = 128) without one;
+    points_world (F, 3) float32 metres. intrinsics: the references' camera (queries are assumed to
+    share it, resized)."""
 
     scenes: tuple[str, ...]
     view_scene: np.ndarray
@@ -99,13 +153,15 @@ class ReferenceViews:
     points_world: np.ndarray
     intrinsics: Intrinsics
     keyframes: KeyframeConfig
+    code: DescriptorCode | None = None
 
     def __post_init__(self) -> None:
         views = len(self.view_scene)
         if self.view_t.shape != (views, 3) or self.view_q.shape != (views, 4) or self.view_start.shape != (views + 1,):
             raise ValueError("reference views: per-view arrays disagree in length")
-        if self.descriptors.shape != (self.view_start[-1], DESCRIPTOR_BYTES) or self.descriptors.dtype != np.uint8:
-            raise ValueError(f"reference views: descriptors must be ({self.view_start[-1]}, 128) uint8")
+        dims = DESCRIPTOR_BYTES if self.code is None else self.code.basis.shape[1]
+        if self.descriptors.shape != (self.view_start[-1], dims) or self.descriptors.dtype != np.uint8:
+            raise ValueError(f"reference views: descriptors must be ({self.view_start[-1]}, {dims}) uint8")
         if self.points_world.shape != (self.view_start[-1], 3):
             raise ValueError("reference views: points_world must have one row per descriptor")
         if np.any(np.diff(self.view_start) < 0) or self.view_start[0] != 0:
@@ -113,13 +169,28 @@ class ReferenceViews:
         if views and not 0 <= self.view_scene.min() <= self.view_scene.max() < len(self.scenes):
             raise ValueError("reference views: a view names an unknown scene")
 
+    def query_descriptors(self, descriptors_f128: np.ndarray) -> np.ndarray:
+        """(K, D) float32: a query's SIFT descriptors in the space the views' are matched in."""
+        return descriptors_f128.astype(np.float32) if self.code is None else self.code.project(descriptors_f128)
+
+    def view_descriptors(self, view: int) -> np.ndarray:
+        """(n, D) float32 descriptors of one keyframe (decoded per view: the map stays uint8 in memory,
+        and OpenCV matches float32 ~7x faster than uint8)."""
+        codes = self.descriptors[self.view_start[view]:self.view_start[view + 1]]
+        return codes.astype(np.float32) if self.code is None else self.code.decode(codes)
+
     def to_bytes(self) -> bytes:
+        """The npz: points as int16 offsets from their keyframe (rounded, as `build_reference_views`
+        rounds them), the code's arrays beside the descriptors."""
+        owner = np.repeat(np.arange(len(self.view_t)), np.diff(self.view_start))
+        offsets = np.rint((self.points_world.astype(np.float64) - self.view_t[owner]) / POINT_UNIT_M)
+        code = {} if self.code is None else {f"code_{k}": v for k, v in asdict(self.code).items()}
         buffer = io.BytesIO()
         np.savez_compressed(
             buffer, scenes=np.array(self.scenes), view_scene=self.view_scene, view_t=self.view_t,
             view_q=self.view_q, view_start=self.view_start, descriptors=self.descriptors,
-            points_world=self.points_world, intrinsics=np.array(list(asdict(self.intrinsics).values())),
-            keyframes=np.array(list(asdict(self.keyframes).values())))
+            point_offsets=offsets.astype(np.int16), intrinsics=np.array(list(asdict(self.intrinsics).values())),
+            keyframes=np.array(list(asdict(self.keyframes).values())), **code)
         return buffer.getvalue()
 
     @classmethod
@@ -128,21 +199,28 @@ class ReferenceViews:
         try:
             with path.open("rb") as file, np.load(file, allow_pickle=False) as z:
                 w, h, *rest = z["intrinsics"].tolist()
+                view_t, view_start = z["view_t"], z["view_start"].astype(np.int64)
+                # older files hold float32 points (`points_world`) and raw SIFT
+                points = (z["points_world"] if "points_world" in z.files
+                          else _points_from_offsets(view_t, view_start, z["point_offsets"]))
+                code = (DescriptorCode(*(z[f"code_{k}"] for k in ("mean", "basis", "offset", "step")))
+                        if "code_basis" in z.files else None)
                 return cls(
                     scenes=tuple(str(s) for s in z["scenes"]), view_scene=z["view_scene"].astype(np.int64),
-                    view_t=z["view_t"], view_q=z["view_q"], view_start=z["view_start"].astype(np.int64),
-                    descriptors=z["descriptors"], points_world=z["points_world"],
+                    view_t=view_t, view_q=z["view_q"], view_start=view_start,
+                    descriptors=z["descriptors"], points_world=points,
                     intrinsics=Intrinsics(int(w), int(h), *rest),
-                    keyframes=_keyframe_config(z["keyframes"].tolist()))
+                    keyframes=_keyframe_config(z["keyframes"].tolist()), code=code)
         except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
             raise BundleError(path, f"invalid reference views: {exc}") from None
 
 
 def _keyframe_config(values: list[float]) -> KeyframeConfig:
-    """The stored KeyframeConfig (files written before `subset` and `seed` hold the first three)."""
-    spacing_m, spacing_deg, features, *drawn = values
-    subset, seed = drawn or (1.0, 0)
-    return KeyframeConfig(spacing_m, spacing_deg, int(features), subset, int(seed))
+    """The stored KeyframeConfig. Older files hold fewer values: the first three (before `subset` and
+    `seed`) or five (before `descriptor_dims`, raw SIFT); the missing ones are what those files were."""
+    written_before = (1.0, 0, DESCRIPTOR_BYTES)
+    spacing_m, spacing_deg, features, subset, seed, dims = [*values, *written_before[len(values) - 3:]]
+    return KeyframeConfig(spacing_m, spacing_deg, int(features), subset, int(seed), int(dims))
 
 
 def sift(features: int) -> cv2.SIFT:
@@ -189,7 +267,8 @@ def build_reference_views(data_dir: str | Path, scenes: list[str], config: Keyfr
     labels = sample_subset(load_split(data_dir, "train"), config.subset, config.seed)
     intrinsics = Intrinsics.for_dataset(data_dir)
     detector = sift(config.features)
-    view_scene, view_t, view_q, counts, descriptors, points = [], [], [], [0], [], []
+    view_scene, view_t, view_q, counts, descriptors, offsets = [], [], [], [0], [], []
+    reach = np.iinfo(np.int16).max * POINT_UNIT_M
     for scene_id, scene in enumerate(scenes):
         rows = np.flatnonzero(labels.scene == scene)
         if not len(rows):
@@ -203,17 +282,22 @@ def build_reference_views(data_dir: str | Path, scenes: list[str], config: Keyfr
             with Image.open(depth_path) as depth:
                 depth_m = np.asarray(depth, dtype=np.float64) * intrinsics.depth_unit_m
             xyz, valid = lift_to_world(uv, depth_m, intrinsics, labels.t[i], labels.q[i])
+            valid &= np.all(np.abs(xyz - labels.t[i]) < reach, axis=1)
             view_scene.append(scene_id)
             view_t.append(labels.t[i])
             view_q.append(labels.q[i])
             counts.append(int(valid.sum()))
-            descriptors.append(desc[valid].astype(np.uint8))
-            points.append(xyz[valid].astype(np.float32))
+            descriptors.append(desc[valid])
+            offsets.append(np.rint((xyz[valid] - labels.t[i]) / POINT_UNIT_M).astype(np.int16))
+    view_t_v3, view_start = np.array(view_t), np.cumsum(counts).astype(np.int64)
+    sift_f128 = np.concatenate(descriptors)
+    code = None if config.descriptor_dims >= DESCRIPTOR_BYTES else DescriptorCode.fit(sift_f128, config.descriptor_dims)
     return ReferenceViews(
-        scenes=tuple(scenes), view_scene=np.array(view_scene, np.int64), view_t=np.array(view_t),
-        view_q=np.array(view_q), view_start=np.cumsum(counts).astype(np.int64),
-        descriptors=np.concatenate(descriptors), points_world=np.concatenate(points),
-        intrinsics=intrinsics, keyframes=config)
+        scenes=tuple(scenes), view_scene=np.array(view_scene, np.int64), view_t=view_t_v3,
+        view_q=np.array(view_q), view_start=view_start,
+        descriptors=sift_f128.astype(np.uint8) if code is None else code.encode(sift_f128),
+        points_world=_points_from_offsets(view_t_v3, view_start, np.concatenate(offsets)),
+        intrinsics=intrinsics, keyframes=config, code=code)
 
 
 def write_reference_views(bundle_dir: str | Path, views: ReferenceViews) -> FileSpec:
@@ -292,7 +376,8 @@ class Matcher:
         if image.size != (intrinsics.width, intrinsics.height):
             image = image.resize((intrinsics.width, intrinsics.height), Image.BILINEAR)
         cfg = self.config
-        uv, desc = detect(sift(cfg.features), np.asarray(image.convert("L")))
+        uv, sift_k128 = detect(sift(cfg.features), np.asarray(image.convert("L")))
+        desc = self.references.query_descriptors(sift_k128)
         pose_7 = np.asarray(pose_7, np.float64)
         ranked = self.nearest_views(scene_id, pose_7, max(cfg.views, cfg.fallback_views))
         image_pts, world_pts = self._match(uv, desc, ranked[: cfg.views])
@@ -302,19 +387,18 @@ class Matcher:
             result = self._solve(image_pts + more_image, world_pts + more_world, ranked, pose_7[:3])
         return result
 
-    def _match(self, uv_k2: np.ndarray, desc_k128: np.ndarray, views: np.ndarray
+    def _match(self, uv_k2: np.ndarray, desc_kd: np.ndarray, views: np.ndarray
                ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """(image points, world points) of the query's ratio-test matches in `views`."""
+        """(image points, world points) of the query's ratio-test matches in `views` (`desc_kd`: its
+        descriptors in the views' space, ``ReferenceViews.query_descriptors``)."""
         refs = self.references
         image_pts, world_pts = [], []
         matcher = cv2.BFMatcher(cv2.NORM_L2)
         for view in views:
             start, stop = refs.view_start[view], refs.view_start[view + 1]
-            if len(desc_k128) == 0 or stop - start < 2:
+            if len(desc_kd) == 0 or stop - start < 2:
                 continue
-            # float32 per view, not for the whole map: OpenCV matches float32 ~7x faster than uint8, and
-            # the map stays uint8 in memory (a quarter of the RSS)
-            for pair in matcher.knnMatch(desc_k128, refs.descriptors[start:stop].astype(np.float32), k=2):
+            for pair in matcher.knnMatch(desc_kd, refs.view_descriptors(view), k=2):
                 if len(pair) == 2 and pair[0].distance < self.config.ratio * pair[1].distance:
                     image_pts.append(uv_k2[pair[0].queryIdx])
                     world_pts.append(refs.points_world[start + pair[0].trainIdx])

@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 
 from larpose.argtypes import fraction
-from larpose.matching import KeyframeConfig
+from larpose.matching import DESCRIPTOR_BYTES, KeyframeConfig
 from larpose.synth.plan import SPLIT_ORDER, SynthConfig
 
 
@@ -101,6 +101,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                             help="a frame within this distance and --spacing-deg of a keyframe is skipped")
     references.add_argument("--spacing-deg", type=float, default=keyframes.spacing_deg)
     references.add_argument("--features", type=int, default=keyframes.features, help="SIFT keypoints per keyframe")
+    references.add_argument("--descriptor-dims", type=int, choices=range(1, DESCRIPTOR_BYTES + 1),
+                            default=keyframes.descriptor_dims, metavar="1..128",
+                            help="principal components kept per SIFT descriptor, a byte each (128: SIFT as it is)")
     references.add_argument("--subset", type=fraction, default=keyframes.subset,
                             help="draw from this fraction of each scene's training frames (as larpose train --subset)")
     references.add_argument("--seed", type=int, default=keyframes.seed, help="the subset's seed (as larpose train's)")
@@ -156,7 +159,7 @@ def _references(args: argparse.Namespace) -> int:
     from larpose.matching import add_reference_views
 
     config = KeyframeConfig(spacing_m=args.spacing_m, spacing_deg=args.spacing_deg, features=args.features,
-                            subset=args.subset, seed=args.seed)
+                            subset=args.subset, seed=args.seed, descriptor_dims=args.descriptor_dims)
     print(add_reference_views(args.bundle, args.dataset_dir, config, overwrite=args.overwrite))
     return 0
 

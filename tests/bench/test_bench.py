@@ -70,8 +70,9 @@ def test_in_process_cases(report):
                                                    "iteration", "iteration_sum", "total"}
     assert {"reencode", "reencode_sum"} <= set(ip["naive"][2]["stages"])
     assert ip["encode_once"][2]["stages"]["refine_step"]["count"] == 3 * TINY.repeats
-    # encoding once or every iteration gives the same pose (the same graphs on the same input)
-    assert ip["naive_vs_encode_once_max_abs"] < 1e-5
+    # encoding once or every iteration gives the same pose; the naive flow runs one refine_step call a
+    # step and the Localizer the fused graph, so rounding differs as above (6.8e-5 seen on one CPU)
+    assert ip["naive_vs_encode_once_max_abs"] < 1e-4
     assert [c["batch"] for c in results["batch"]] == [1, 2]
 
 

@@ -49,6 +49,22 @@ def test_record_writes_the_bundles_own_figures(bundle_copy, pipeline_dataset):
     assert before.metrics is None or before.metrics["source"] != after.metrics["source"]
 
 
+def test_record_keeps_the_baselines_of_the_same_split_only_when_asked(bundle_copy, pipeline_dataset):
+    first = evaluate_bundle(bundle_copy, pipeline_dataset, iterations=0)
+    chance = json.loads(json.dumps(first["methods"]["apr"])) | {"note": "a baseline row"}
+    record_metrics(bundle_copy, first | {"methods": first["methods"] | {"chance": chance}})
+    again = evaluate_bundle(bundle_copy, pipeline_dataset, iterations=1)
+    record_metrics(bundle_copy, again, keep_baselines=True)
+    kept = load_manifest(bundle_copy).metrics
+    assert kept["methods"]["chance"] == chance and kept["carried_over"] == ["chance"]
+    assert kept["methods"]["refined_1"] == json.loads(json.dumps(again["methods"]["refined_1"]))
+    record_metrics(bundle_copy, again)
+    assert "chance" not in load_manifest(bundle_copy).metrics["methods"]
+    other_split = evaluate_bundle(bundle_copy, pipeline_dataset, split="train", iterations=0)
+    with pytest.raises(ValueError, match="no baselines to keep"):
+        record_metrics(bundle_copy, other_split, keep_baselines=True)
+
+
 def test_record_refuses_another_bundles_figures(bundle_copy, pipeline_dataset, tmp_path):
     figures = evaluate_bundle(bundle_copy, pipeline_dataset, iterations=0)
     figures["bundle"]["bundle_id"] = "larpose-000000000000"

@@ -1,6 +1,8 @@
 """Refinement by matching (larpose.matching) on the rendered pipeline dataset: keyframes, the npz,
 and PnP against the training views' depth."""
 
+from dataclasses import asdict
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -10,18 +12,23 @@ from larpose.data.index import load_split
 from larpose.data.subsets import sample_subset
 from larpose.errors import BundleError
 from larpose.matching import (
+    DescriptorCode,
     KeyframeConfig,
     Matcher,
     MatchConfig,
     ReferenceViews,
     add_reference_views,
     build_reference_views,
+    detect,
+    lift_to_world,
     load_reference_views,
     select_keyframes,
+    sift,
 )
 from larpose.pose import orientation_error_deg, perturb_pose, position_error_m
 
 EVERY_FRAME = KeyframeConfig(spacing_m=0.0, spacing_deg=0.0, features=300)
+RAW_SIFT = KeyframeConfig(spacing_m=0.0, spacing_deg=0.0, features=300, descriptor_dims=128)
 
 
 @pytest.fixture(scope="module")
@@ -32,6 +39,11 @@ def scenes(pipeline_dataset):
 @pytest.fixture(scope="module")
 def references(pipeline_dataset, scenes):
     return build_reference_views(pipeline_dataset, scenes, EVERY_FRAME)
+
+
+@pytest.fixture(scope="module")
+def raw_references(pipeline_dataset, scenes):
+    return build_reference_views(pipeline_dataset, scenes, RAW_SIFT)
 
 
 def _refine_from_perturbed(matcher, data_dir, scenes, split, rng):
@@ -97,7 +109,8 @@ def test_a_pnp_pose_far_from_the_estimate_is_refused(pipeline_dataset, scenes, r
     assert refused.reason == "far_from_estimate"
 
 
-def test_too_few_matches_retry_with_more_views(pipeline_dataset, scenes, references, rng):
+def test_too_few_matches_retry_with_more_views(pipeline_dataset, scenes, raw_references, rng):
+    references = raw_references  # the rule under test, with the most matches this tiny map allows
     labels = load_split(pipeline_dataset, "test")
     once, twice = Matcher(references, MatchConfig(views=2, fallback_views=0)), Matcher(references, MatchConfig(views=2))
     gained = 0
@@ -143,6 +156,9 @@ def test_reference_views_round_trip_and_reject_a_damaged_file(references, tmp_pa
     assert again.intrinsics == references.intrinsics
     for name in ("view_scene", "view_t", "view_q", "view_start", "descriptors", "points_world"):
         np.testing.assert_array_equal(getattr(again, name), getattr(references, name))
+    for name in ("mean", "basis", "offset", "step"):
+        np.testing.assert_array_equal(getattr(again.code, name), getattr(references.code, name))
+    assert again.descriptors.shape[1] == EVERY_FRAME.descriptor_dims
     path.write_bytes(references.to_bytes()[:1000])
     with pytest.raises(BundleError, match="invalid reference views"):
         ReferenceViews.read(path)
@@ -165,3 +181,70 @@ def test_added_to_a_bundle_they_are_listed_and_checksummed(pipeline_bundle, pipe
     path.write_bytes(bytes(data))
     with pytest.raises(BundleError, match="sha256"):
         load_manifest(bundle, verify=True)
+
+
+def test_the_cli_builds_the_views_it_is_asked_for(pipeline_bundle, pipeline_dataset, tmp_path):
+    import shutil
+
+    from larpose.cli import main
+
+    bundle = shutil.copytree(pipeline_bundle, tmp_path / "bundle")
+    assert main(["data", "references", str(pipeline_dataset), "--bundle", str(bundle), "--spacing-m", "0",
+                 "--spacing-deg", "0", "--features", "200", "--descriptor-dims", "16"]) == 0
+    manifest = load_manifest(bundle, verify=True)
+    views = load_reference_views(bundle, manifest.reference_views, manifest.scenes)
+    assert views.keyframes == KeyframeConfig(0.0, 0.0, 200, descriptor_dims=16)
+    assert views.code.basis.shape == (128, 16) and views.descriptors.shape[1] == 16
+    with pytest.raises(SystemExit):
+        main(["data", "references", str(pipeline_dataset), "--bundle", str(bundle), "--descriptor-dims", "129"])
+
+
+def test_stored_points_are_the_lifted_keypoints_to_half_a_millimetre(pipeline_dataset, scenes, references):
+    from larpose.data.intrinsics import Intrinsics
+
+    labels = load_split(pipeline_dataset, "train")
+    intrinsics = Intrinsics.for_dataset(pipeline_dataset)
+    color = pipeline_dataset / labels.img_path[0]
+    with Image.open(color) as image:
+        uv, _ = detect(sift(EVERY_FRAME.features), np.asarray(image.convert("L")))
+    with Image.open(color.with_name(color.name.replace(".color.png", ".depth.png"))) as depth:
+        depth_m = np.asarray(depth, dtype=np.float64) * intrinsics.depth_unit_m
+    xyz, valid = lift_to_world(uv, depth_m, intrinsics, labels.t[0], labels.q[0])
+    view = int(np.flatnonzero(np.all(references.view_t == labels.t[0], axis=1))[0])
+    stored = references.points_world[references.view_start[view]:references.view_start[view + 1]]
+    assert len(stored) == valid.sum() > 20
+    np.testing.assert_allclose(stored, xyz[valid], atol=5.01e-4, rtol=0)
+
+
+def test_descriptor_code_keeps_the_leading_components_and_their_neighbours(raw_references, rng):
+    sift_f = raw_references.descriptors.astype(np.float32)
+    code = DescriptorCode.fit(sift_f, 32)
+    np.testing.assert_allclose(code.basis.T @ code.basis, np.eye(32), atol=1e-5)
+    projected = code.project(sift_f)
+    variance = projected.var(axis=0)
+    assert np.all(np.diff(variance) <= 1e-3 * variance[0])  # leading components first
+    decoded = code.decode(code.encode(sift_f))
+    inside = (projected >= code.offset) & (projected <= code.offset + 255 * code.step)
+    assert inside.mean() > 0.99
+    assert np.all((np.abs(decoded - projected) <= code.step / 2 + 1e-4)[inside])
+    # Nearest neighbours under the code are mostly SIFT's own: what the ratio test relies on.
+    queries, pool = rng.choice(len(sift_f), 200, replace=False), np.arange(len(sift_f))
+    def nearest(x):
+        d = ((x[queries, None, :] - x[None, pool, :]) ** 2).sum(-1)
+        d[np.arange(len(queries)), queries] = np.inf
+        return d.argmin(axis=1)
+    assert np.mean(nearest(sift_f) == nearest(decoded)) > 0.7
+
+
+def test_files_written_before_the_code_read_as_raw_sift(raw_references, tmp_path):
+    refs = raw_references
+    path = tmp_path / "old.npz"
+    np.savez_compressed(
+        path, scenes=np.array(refs.scenes), view_scene=refs.view_scene, view_t=refs.view_t, view_q=refs.view_q,
+        view_start=refs.view_start, descriptors=refs.descriptors, points_world=refs.points_world,
+        intrinsics=np.array(list(asdict(refs.intrinsics).values())),
+        keyframes=np.array([1.0, 45.0, 500.0]))
+    old = ReferenceViews.read(path)
+    assert old.code is None and old.keyframes == KeyframeConfig(1.0, 45.0, 500, 1.0, 0, 128)
+    np.testing.assert_array_equal(old.points_world, refs.points_world)
+    np.testing.assert_array_equal(old.view_descriptors(3), refs.descriptors[refs.view_start[3]:refs.view_start[4]])

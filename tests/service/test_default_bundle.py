@@ -78,8 +78,8 @@ def test_default_bundle_matching_puts_its_samples_closer_than_the_graphs():
     _, graphs = _localize_samples(manifest.default_iterations)
     _, matched = _localize_samples(manifest.default_iterations, match=True)
     taken = np.array([r.match.accepted for _, r in matched])
-    # On the test split PnP is taken for 86 % of the frames; of the seven samples five are (entrance's
-    # right pose and stairs' wrong one are refused by the 1 m gate). Those taken land within
+    # On the test split PnP is taken for 87 % of the frames; of the seven samples five are (entrance's
+    # right pose is refused by the 1 m gate, pharmacy's has too few inliers). Those taken land within
     # centimetres of the truth, from the graphs' 0.2-0.9 m.
     assert taken.sum() >= 4, [r.match.reason for _, r in matched]
     assert np.all(_position_errors(matched)[taken] < 0.1)
