@@ -152,7 +152,8 @@ def _in_process(localizer: Localizer, sessions: GraphSessions, image: Image.Imag
     unrolled = localizer.manifest.unrolled_iterations
     single = None
     if unrolled is not None:
-        single = Localizer(localizer.bundle_dir, localizer.manifest, localizer.threads, use_unrolled=False)
+        single = Localizer(localizer.bundle_dir, localizer.manifest, localizer.threads, use_unrolled=False,
+                           use_references=localizer.matcher is not None)
         benches += [Bench("single_steps", n, lambda n=n: localizer_timings(single, image, n))
                     for n in iterations if n >= unrolled]
     cases = time_interleaved(benches, repeats=config.repeats, warmup=config.warmup, desc="in-process",

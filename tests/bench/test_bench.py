@@ -19,6 +19,7 @@ from bench.targets import TARGETS  # noqa: E402
 from export.quantize import quantize_bundle  # noqa: E402
 from larpose.bundle import load_manifest  # noqa: E402
 from larpose.errors import BundleError  # noqa: E402
+from larpose.matching import KeyframeConfig, add_reference_views  # noqa: E402
 from larpose.cli import main as cli_main  # noqa: E402
 
 TINY = BenchConfig(iterations=(0, 1, 3), repeats=3, warmup=1, eager_repeats=2, batch_sizes=(1, 2),
@@ -26,9 +27,11 @@ TINY = BenchConfig(iterations=(0, 1, 3), repeats=3, warmup=1, eager_repeats=2, b
 
 
 @pytest.fixture(scope="module")
-def int8_bundle(pipeline_bundle, tmp_path_factory):
-    """The int8 copy of the pipeline bundle: served as the default bundle is."""
-    return quantize_bundle(pipeline_bundle, tmp_path_factory.mktemp("bench") / "int8", "int8")
+def int8_bundle(pipeline_bundle, pipeline_dataset, tmp_path_factory):
+    """The int8 copy of the pipeline bundle with reference views: served as the default bundle is."""
+    bundle = quantize_bundle(pipeline_bundle, tmp_path_factory.mktemp("bench") / "int8", "int8")
+    add_reference_views(bundle, pipeline_dataset, KeyframeConfig(spacing_m=0.0, spacing_deg=0.0, features=300))
+    return bundle
 
 
 @pytest.fixture(scope="module")
@@ -69,11 +72,27 @@ def test_in_process_cases(report):
     assert set(ip["encode_once"][2]["stages"]) == {"preprocess", "apr", "refine_step", "refine_step_sum",
                                                    "iteration", "iteration_sum", "total"}
     assert {"reencode", "reencode_sum"} <= set(ip["naive"][2]["stages"])
+    # the graphs alone, in every pipeline, though the bundle has reference views
+    assert set(ip["single_steps"][0]["stages"]) == set(ip["encode_once"][2]["stages"])
     assert ip["encode_once"][2]["stages"]["refine_step"]["count"] == 3 * TINY.repeats
     # encoding once or every iteration gives the same pose; the naive flow runs one refine_step call a
     # step and the Localizer the fused graph, so rounding differs as above (6.8e-5 seen on one CPU)
     assert ip["naive_vs_encode_once_max_abs"] < 1e-4
     assert [c["batch"] for c in results["batch"]] == [1, 2]
+
+
+def test_matching_section_times_the_graphs_against_matching(report, int8_bundle):
+    _, results = report
+    matching = results["matching"]
+    graphs, matched = matching["cases"]
+    assert (graphs["pipeline"], matched["pipeline"]) == ("graphs", "matched")
+    assert "match" in matched["stages"] and "match" not in graphs["stages"]
+    _case_ok(graphs)
+    _case_ok(matched)
+    samples = load_manifest(int8_bundle).samples
+    assert [s["image"] for s in matching["samples"]] == [s.file for s in samples]
+    for sample in matching["samples"]:
+        assert math.isfinite(sample["position_error_m"]) and sample["inliers"] >= 0
 
 
 def test_served_bundle_thread_sweep(report):
