@@ -54,14 +54,17 @@ class KeyframeConfig:
     detected per keyframe; those without depth (or over 32.7 m from the camera) are dropped.
     `subset` / `seed`: the frames drawn from (``larpose.data.subsets.sample_subset``, the same draw
     as ``larpose train --subset --seed``). `descriptor_dims`: principal components kept per
-    descriptor, one byte each (``DescriptorCode``); 128 stores SIFT as it is."""
+    descriptor, one byte each (``DescriptorCode``); 128 stores SIFT as it is. `contrast_threshold`:
+    SIFT's, for the keyframes and for the queries matched against them (OpenCV's default 0.04
+    leaves low-texture views, such as stairs, with too few keypoints)."""
 
-    spacing_m: float = 0.5
+    spacing_m: float = 0.75
     spacing_deg: float = 45.0
     features: int = 500
     subset: float = 1.0
     seed: int = 0
     descriptor_dims: int = 32
+    contrast_threshold: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -217,15 +220,16 @@ class ReferenceViews:
 
 def _keyframe_config(values: list[float]) -> KeyframeConfig:
     """The stored KeyframeConfig. Older files hold fewer values: the first three (before `subset` and
-    `seed`) or five (before `descriptor_dims`, raw SIFT); the missing ones are what those files were."""
-    written_before = (1.0, 0, DESCRIPTOR_BYTES)
-    spacing_m, spacing_deg, features, subset, seed, dims = [*values, *written_before[len(values) - 3:]]
-    return KeyframeConfig(spacing_m, spacing_deg, int(features), subset, int(seed), int(dims))
+    `seed`), five (before `descriptor_dims`: raw SIFT) or six (before `contrast_threshold`: OpenCV's
+    0.04); the missing ones are what those files were."""
+    written_before = (1.0, 0, DESCRIPTOR_BYTES, 0.04)
+    spacing_m, spacing_deg, features, subset, seed, dims, contrast = [*values, *written_before[len(values) - 3:]]
+    return KeyframeConfig(spacing_m, spacing_deg, int(features), subset, int(seed), int(dims), contrast)
 
 
-def sift(features: int) -> cv2.SIFT:
-    """OpenCV SIFT keeping the `features` strongest keypoints."""
-    return cv2.SIFT_create(nfeatures=features)
+def sift(features: int, contrast_threshold: float) -> cv2.SIFT:
+    """OpenCV SIFT keeping the `features` strongest keypoints above the contrast threshold."""
+    return cv2.SIFT_create(nfeatures=features, contrastThreshold=contrast_threshold)
 
 
 def detect(detector: cv2.SIFT, gray_hw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -266,7 +270,7 @@ def build_reference_views(data_dir: str | Path, scenes: list[str], config: Keyfr
     data_dir = Path(data_dir)
     labels = sample_subset(load_split(data_dir, "train"), config.subset, config.seed)
     intrinsics = Intrinsics.for_dataset(data_dir)
-    detector = sift(config.features)
+    detector = sift(config.features, config.contrast_threshold)
     view_scene, view_t, view_q, counts, descriptors, offsets = [], [], [], [0], [], []
     reach = np.iinfo(np.int16).max * POINT_UNIT_M
     for scene_id, scene in enumerate(scenes):
@@ -376,7 +380,8 @@ class Matcher:
         if image.size != (intrinsics.width, intrinsics.height):
             image = image.resize((intrinsics.width, intrinsics.height), Image.BILINEAR)
         cfg = self.config
-        uv, sift_k128 = detect(sift(cfg.features), np.asarray(image.convert("L")))
+        uv, sift_k128 = detect(sift(cfg.features, self.references.keyframes.contrast_threshold),
+                               np.asarray(image.convert("L")))
         desc = self.references.query_descriptors(sift_k128)
         pose_7 = np.asarray(pose_7, np.float64)
         ranked = self.nearest_views(scene_id, pose_7, max(cfg.views, cfg.fallback_views))

@@ -104,6 +104,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     references.add_argument("--descriptor-dims", type=int, choices=range(1, DESCRIPTOR_BYTES + 1),
                             default=keyframes.descriptor_dims, metavar="1..128",
                             help="principal components kept per SIFT descriptor, a byte each (128: SIFT as it is)")
+    references.add_argument("--contrast-threshold", type=float, default=keyframes.contrast_threshold,
+                            help="SIFT's contrast threshold, for the keyframes and the queries (OpenCV's default: 0.04)")
     references.add_argument("--subset", type=fraction, default=keyframes.subset,
                             help="draw from this fraction of each scene's training frames (as larpose train --subset)")
     references.add_argument("--seed", type=int, default=keyframes.seed, help="the subset's seed (as larpose train's)")
@@ -159,7 +161,8 @@ def _references(args: argparse.Namespace) -> int:
     from larpose.matching import add_reference_views
 
     config = KeyframeConfig(spacing_m=args.spacing_m, spacing_deg=args.spacing_deg, features=args.features,
-                            subset=args.subset, seed=args.seed, descriptor_dims=args.descriptor_dims)
+                            subset=args.subset, seed=args.seed, descriptor_dims=args.descriptor_dims,
+                            contrast_threshold=args.contrast_threshold)
     print(add_reference_views(args.bundle, args.dataset_dir, config, overwrite=args.overwrite))
     return 0
 

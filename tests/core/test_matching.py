@@ -183,6 +183,22 @@ def test_added_to_a_bundle_they_are_listed_and_checksummed(pipeline_bundle, pipe
         load_manifest(bundle, verify=True)
 
 
+def test_the_contrast_threshold_holds_for_keyframes_and_queries(pipeline_dataset, scenes, references):
+    from dataclasses import replace
+
+    high = replace(EVERY_FRAME, contrast_threshold=0.08)
+    assert build_reference_views(pipeline_dataset, scenes, high).view_start[-1] < references.view_start[-1]
+    # the query is detected with the map's threshold: fewer keypoints, fewer matches
+    labels = load_split(pipeline_dataset, "train")
+    with Image.open(pipeline_dataset / labels.img_path[0]) as image:
+        image = image.convert("RGB")
+    pose = np.concatenate([labels.t[0], labels.q[0]])
+    scene_id = scenes.index(labels.scene[0])
+    low_query = Matcher(references).refine(image, scene_id, pose)
+    high_query = Matcher(replace(references, keyframes=high)).refine(image, scene_id, pose)
+    assert high_query.correspondences < low_query.correspondences
+
+
 def test_the_cli_builds_the_views_it_is_asked_for(pipeline_bundle, pipeline_dataset, tmp_path):
     import shutil
 
@@ -190,10 +206,11 @@ def test_the_cli_builds_the_views_it_is_asked_for(pipeline_bundle, pipeline_data
 
     bundle = shutil.copytree(pipeline_bundle, tmp_path / "bundle")
     assert main(["data", "references", str(pipeline_dataset), "--bundle", str(bundle), "--spacing-m", "0",
-                 "--spacing-deg", "0", "--features", "200", "--descriptor-dims", "16"]) == 0
+                 "--spacing-deg", "0", "--features", "200", "--descriptor-dims", "16",
+                 "--contrast-threshold", "0.03"]) == 0
     manifest = load_manifest(bundle, verify=True)
     views = load_reference_views(bundle, manifest.reference_views, manifest.scenes)
-    assert views.keyframes == KeyframeConfig(0.0, 0.0, 200, descriptor_dims=16)
+    assert views.keyframes == KeyframeConfig(0.0, 0.0, 200, descriptor_dims=16, contrast_threshold=0.03)
     assert views.code.basis.shape == (128, 16) and views.descriptors.shape[1] == 16
     with pytest.raises(SystemExit):
         main(["data", "references", str(pipeline_dataset), "--bundle", str(bundle), "--descriptor-dims", "129"])
@@ -206,7 +223,7 @@ def test_stored_points_are_the_lifted_keypoints_to_half_a_millimetre(pipeline_da
     intrinsics = Intrinsics.for_dataset(pipeline_dataset)
     color = pipeline_dataset / labels.img_path[0]
     with Image.open(color) as image:
-        uv, _ = detect(sift(EVERY_FRAME.features), np.asarray(image.convert("L")))
+        uv, _ = detect(sift(EVERY_FRAME.features, EVERY_FRAME.contrast_threshold), np.asarray(image.convert("L")))
     with Image.open(color.with_name(color.name.replace(".color.png", ".depth.png"))) as depth:
         depth_m = np.asarray(depth, dtype=np.float64) * intrinsics.depth_unit_m
     xyz, valid = lift_to_world(uv, depth_m, intrinsics, labels.t[0], labels.q[0])
@@ -245,6 +262,6 @@ def test_files_written_before_the_code_read_as_raw_sift(raw_references, tmp_path
         intrinsics=np.array(list(asdict(refs.intrinsics).values())),
         keyframes=np.array([1.0, 45.0, 500.0]))
     old = ReferenceViews.read(path)
-    assert old.code is None and old.keyframes == KeyframeConfig(1.0, 45.0, 500, 1.0, 0, 128)
+    assert old.code is None and old.keyframes == KeyframeConfig(1.0, 45.0, 500, 1.0, 0, 128, 0.04)
     np.testing.assert_array_equal(old.points_world, refs.points_world)
     np.testing.assert_array_equal(old.view_descriptors(3), refs.descriptors[refs.view_start[3]:refs.view_start[4]])
