@@ -42,7 +42,7 @@ from larpose.bundle import load_manifest, write_manifest
 from larpose.data.index import load_split
 from larpose.data.labels_csv import SPLITS
 from larpose.data.scene_list import SceneList
-from larpose.metrics import THRESHOLDS, pose_errors, summarize_by_scene
+from larpose.metrics import BASELINES, THRESHOLDS, pose_errors, summarize_by_scene
 from larpose.report.markdown import megabytes
 from service.benchmarking import StageStats
 from service.pipeline import Localizer
@@ -151,8 +151,6 @@ def record_metrics(bundle_dir: str | Path, figures: dict[str, Any], keep_baselin
     methods = dict(figures["methods"])
     carried = []
     if keep_baselines:
-        from training.retrieval import BASELINES
-
         old = manifest.metrics or {}
         if (old.get("split"), old.get("frames")) != (figures["split"], figures["frames"]):
             raise ValueError(f"{bundle_dir}'s metrics are not of the {figures['split']} split's "

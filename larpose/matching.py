@@ -131,6 +131,12 @@ class DescriptorCode:
         return codes_kd.astype(np.float32) * self.step + self.offset
 
 
+def _point_offsets(view_t: np.ndarray, view_start: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(F, 3) int16 offsets (`POINT_UNIT_M`, rounded) of world points from their keyframes' centres."""
+    owner = np.repeat(np.arange(len(view_t)), np.diff(view_start))
+    return np.rint((points.astype(np.float64) - view_t[owner]) / POINT_UNIT_M).astype(np.int16)
+
+
 def _points_from_offsets(view_t: np.ndarray, view_start: np.ndarray, offset_units: np.ndarray) -> np.ndarray:
     """(F, 3) float32 world points from int16 offsets (`POINT_UNIT_M`) to their keyframes' centres."""
     owner = np.repeat(np.arange(len(view_t)), np.diff(view_start))
@@ -183,16 +189,15 @@ class ReferenceViews:
         return codes.astype(np.float32) if self.code is None else self.code.decode(codes)
 
     def to_bytes(self) -> bytes:
-        """The npz: points as int16 offsets from their keyframe (rounded, as `build_reference_views`
-        rounds them), the code's arrays beside the descriptors."""
-        owner = np.repeat(np.arange(len(self.view_t)), np.diff(self.view_start))
-        offsets = np.rint((self.points_world.astype(np.float64) - self.view_t[owner]) / POINT_UNIT_M)
+        """The npz: points as int16 offsets from their keyframe (``_point_offsets``, as
+        `build_reference_views` rounds them), the code's arrays beside the descriptors."""
+        offsets = _point_offsets(self.view_t, self.view_start, self.points_world)
         code = {} if self.code is None else {f"code_{k}": v for k, v in asdict(self.code).items()}
         buffer = io.BytesIO()
         np.savez_compressed(
             buffer, scenes=np.array(self.scenes), view_scene=self.view_scene, view_t=self.view_t,
             view_q=self.view_q, view_start=self.view_start, descriptors=self.descriptors,
-            point_offsets=offsets.astype(np.int16), intrinsics=np.array(list(asdict(self.intrinsics).values())),
+            point_offsets=offsets, intrinsics=np.array(list(asdict(self.intrinsics).values())),
             keyframes=np.array(list(asdict(self.keyframes).values())), **code)
         return buffer.getvalue()
 
@@ -271,7 +276,7 @@ def build_reference_views(data_dir: str | Path, scenes: list[str], config: Keyfr
     labels = sample_subset(load_split(data_dir, "train"), config.subset, config.seed)
     intrinsics = Intrinsics.for_dataset(data_dir)
     detector = sift(config.features, config.contrast_threshold)
-    view_scene, view_t, view_q, counts, descriptors, offsets = [], [], [], [0], [], []
+    view_scene, view_t, view_q, counts, descriptors, points = [], [], [], [0], [], []
     reach = np.iinfo(np.int16).max * POINT_UNIT_M
     for scene_id, scene in enumerate(scenes):
         rows = np.flatnonzero(labels.scene == scene)
@@ -292,7 +297,7 @@ def build_reference_views(data_dir: str | Path, scenes: list[str], config: Keyfr
             view_q.append(labels.q[i])
             counts.append(int(valid.sum()))
             descriptors.append(desc[valid])
-            offsets.append(np.rint((xyz[valid] - labels.t[i]) / POINT_UNIT_M).astype(np.int16))
+            points.append(xyz[valid])
     view_t_v3, view_start = np.array(view_t), np.cumsum(counts).astype(np.int64)
     sift_f128 = np.concatenate(descriptors)
     code = None if config.descriptor_dims >= DESCRIPTOR_BYTES else DescriptorCode.fit(sift_f128, config.descriptor_dims)
@@ -300,7 +305,8 @@ def build_reference_views(data_dir: str | Path, scenes: list[str], config: Keyfr
         scenes=tuple(scenes), view_scene=np.array(view_scene, np.int64), view_t=view_t_v3,
         view_q=np.array(view_q), view_start=view_start,
         descriptors=sift_f128.astype(np.uint8) if code is None else code.encode(sift_f128),
-        points_world=_points_from_offsets(view_t_v3, view_start, np.concatenate(offsets)),
+        points_world=_points_from_offsets(view_t_v3, view_start,
+                                          _point_offsets(view_t_v3, view_start, np.concatenate(points))),
         intrinsics=intrinsics, keyframes=config, code=code)
 
 

@@ -16,6 +16,8 @@ from larpose.pose import orientation_error_deg, position_error_m
 
 THRESHOLDS: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.10, 10.0), (0.25, 10.0))
 """(metres, degrees) pairs for recall: the 5cm/5deg, 10cm/10deg and 25cm/10deg accuracies."""
+BASELINES = ("chance", "retrieval_top1", "retrieval_topk", "oracle")
+"""Pose-estimate names the baselines (``training.retrieval``) add to an evaluation."""
 
 
 def pose_errors(t_est: np.ndarray, q_est: np.ndarray, t_gt: np.ndarray, q_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -29,10 +29,6 @@ from training.checkpoint import save_tensors
 from training.datasets import Split, inference_batches
 from training.transforms import load_rgb, normalize, resize_shorter, to_tensor
 
-BASELINES = ("chance", "retrieval_top1", "retrieval_topk", "oracle")
-"""Pose-estimate names the baselines add to an evaluation."""
-
-
 @dataclass(frozen=True)
 class RetrievalConfig:
     """Whole frame, shorter side `resize` px, ImageNet Lite0 up to its 1280-channel head map,
@@ -128,8 +124,8 @@ def oracle_poses(frames: Split, train: Split) -> np.ndarray:
 def baseline_poses(run_dir: Path, data_dir: Path, split_name: str, frames: Split, train: Split,
                    scene_est: np.ndarray, config: RetrievalConfig = RetrievalConfig(),
                    frames_dir: Path | None = None) -> dict[str, np.ndarray]:
-    """Every baseline of BASELINES over `frames` (images under `frames_dir`, default `data_dir`),
-    with `train` (images under `data_dir`) as the database."""
+    """Every baseline of ``larpose.metrics.BASELINES`` over `frames` (images under `frames_dir`,
+    default `data_dir`), with `train` (images under `data_dir`) as the database."""
     describe = GlobalDescriptor(config)
     query = cached_descriptors(run_dir, split_name, frames_dir or data_dir, frames, describe)
     database = cached_descriptors(run_dir, "train", data_dir, train, describe)

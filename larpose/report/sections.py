@@ -31,7 +31,7 @@ BASELINE_ROWS = (("chance", "baseline: chance (training centroid)"),
                  ("retrieval_top1", "baseline: retrieval, top-1"),
                  ("retrieval_topk", "baseline: retrieval, top-5 average"),
                  ("oracle", "baseline: oracle nearest training view"))
-"""The rows of training.retrieval.BASELINES in the report."""
+"""The rows of larpose.metrics.BASELINES in the report."""
 
 
 def missing(section: str) -> list[str]:

@@ -6,10 +6,10 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from larpose.data.coverage import NEAREST_SCALE  # noqa: E402
+from larpose.metrics import BASELINES  # noqa: E402
 from larpose.pose import orientation_error_deg, position_error_m  # noqa: E402
 from training.datasets import load_dataset  # noqa: E402
 from training.retrieval import (  # noqa: E402
-    BASELINES,
     GlobalDescriptor,
     RetrievalConfig,
     baseline_poses,
