@@ -79,6 +79,7 @@ def localize_split(localizer: Localizer, data_dir: Path, split: str, iterations:
         if result.match is not None:
             poses["matched"].append(_pose(result.pose))
             accepted.append(result.match.accepted)
+            timings.setdefault("detect", []).append(t.detect_ms)
             timings.setdefault("match", []).append(t.match_ms)
     out = {name: np.asarray(v, dtype=np.float64) for name, v in poses.items()}
     out["scene"] = np.asarray(scenes, dtype=np.int64)

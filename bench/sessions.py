@@ -33,6 +33,8 @@ def localizer_timings(localizer: Localizer, image: Image.Image, iterations: int)
                        "iteration": iteration_costs(t.refine_ms, t.image_encode_ms), "total": t.total_ms}
     if t.image_encode_ms is not None:
         out["image_encode"] = t.image_encode_ms
+    if t.detect_ms is not None:
+        out["detect"] = t.detect_ms
     if t.match_ms is not None:
         out["match"] = t.match_ms
     return out

@@ -241,9 +241,9 @@ def detect(detector: cv2.SIFT, gray_hw: np.ndarray) -> tuple[np.ndarray, np.ndar
     """((K, 2) float32 keypoint pixel coordinates, (K, 128) float32 descriptors) of a uint8 image.
     OpenCV's SIFT rounds its descriptor entries to 0..255, so uint8 stores them exactly."""
     keypoints, descriptors = detector.detectAndCompute(gray_hw, None)
-    if descriptors is None:
+    if descriptors is None or not keypoints:
         return np.zeros((0, 2), np.float32), np.zeros((0, DESCRIPTOR_BYTES), np.float32)
-    return np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2), descriptors
+    return cv2.KeyPoint.convert(keypoints).reshape(-1, 2), descriptors
 
 
 def select_keyframes(t_n3: np.ndarray, q_n4: np.ndarray, config: KeyframeConfig) -> np.ndarray:
@@ -344,6 +344,15 @@ def add_reference_views(bundle_dir: str | Path, data_dir: str | Path, config: Ke
 
 
 @dataclass(frozen=True)
+class QueryFeatures:
+    """A query's SIFT keypoints: uv_k2 (K, 2) float32 pixels at the references' resolution,
+    descriptors_kd (K, D) float32 in the views' space (``ReferenceViews.query_descriptors``)."""
+
+    uv_k2: np.ndarray
+    descriptors_kd: np.ndarray
+
+
+@dataclass(frozen=True)
 class MatchResult:
     """pose: (7,) [t, q] from PnP, or None when the estimate stands (`reason` says why).
     correspondences: 2D-3D matches that passed the ratio test; inliers: RANSAC's; views: keyframe ids."""
@@ -363,8 +372,9 @@ class MatchResult:
 class Matcher:
     """Refines a pose of a scene by matching a query image against the nearest reference views.
 
-    Keeps no per-call state (OpenCV's detector and matcher are made per call, a few microseconds),
-    so one instance serves concurrent threads, as the Localizer does."""
+    Keeps no per-call state (OpenCV's detector is made per call, a few microseconds), so one
+    instance serves concurrent threads, as the Localizer does. ``refine`` is ``features`` then
+    ``refine_features``: only the second needs the pose."""
 
     def __init__(self, references: ReferenceViews, config: MatchConfig = MatchConfig()):
         self.references = references
@@ -378,63 +388,83 @@ class Matcher:
                 + orientation_error_deg(refs.view_q[ids], pose_7[3:]) / self.config.deg_per_m)
         return ids[np.argsort(cost, kind="stable")[:count]]
 
-    def refine(self, image: Image.Image, scene_id: int, pose_7: np.ndarray) -> MatchResult:
-        """PnP pose of `image` (RGB, the references' aspect ratio) from keyframes near `pose_7`."""
+    def features(self, image: Image.Image) -> QueryFeatures | None:
+        """SIFT keypoints of `image` (RGB) at the references' resolution, at their contrast threshold;
+        None when its aspect ratio is not theirs. Needs no pose: the Localizer runs it beside the graphs."""
         intrinsics = self.references.intrinsics
         if image.width * intrinsics.height != image.height * intrinsics.width:
-            return MatchResult(None, 0, 0, (), "other_aspect_ratio")
+            return None
         if image.size != (intrinsics.width, intrinsics.height):
             image = image.resize((intrinsics.width, intrinsics.height), Image.BILINEAR)
-        cfg = self.config
-        uv, sift_k128 = detect(sift(cfg.features, self.references.keyframes.contrast_threshold),
+        uv, sift_k128 = detect(sift(self.config.features, self.references.keyframes.contrast_threshold),
                                np.asarray(image.convert("L")))
-        desc = self.references.query_descriptors(sift_k128)
+        return QueryFeatures(uv, self.references.query_descriptors(sift_k128))
+
+    def refine(self, image: Image.Image, scene_id: int, pose_7: np.ndarray) -> MatchResult:
+        """PnP pose of `image` (RGB, the references' aspect ratio) from keyframes near `pose_7`."""
+        return self.refine_features(self.features(image), scene_id, pose_7)
+
+    def refine_features(self, query: QueryFeatures | None, scene_id: int, pose_7: np.ndarray) -> MatchResult:
+        """``refine`` from the query's ``features`` (None: an image of another aspect ratio)."""
+        if query is None:
+            return MatchResult(None, 0, 0, (), "other_aspect_ratio")
+        cfg = self.config
         pose_7 = np.asarray(pose_7, np.float64)
         ranked = self.nearest_views(scene_id, pose_7, max(cfg.views, cfg.fallback_views))
-        image_pts, world_pts = self._match(uv, desc, ranked[: cfg.views])
+        image_pts, world_pts = self._match(query, ranked[: cfg.views])
         result = self._solve(image_pts, world_pts, ranked[: cfg.views], pose_7[:3])
         if result.reason in ("too_few_correspondences", "too_few_inliers") and len(ranked) > cfg.views:
-            more_image, more_world = self._match(uv, desc, ranked[cfg.views:])
-            result = self._solve(image_pts + more_image, world_pts + more_world, ranked, pose_7[:3])
+            more_image, more_world = self._match(query, ranked[cfg.views:])
+            result = self._solve(np.concatenate([image_pts, more_image]), np.concatenate([world_pts, more_world]),
+                                 ranked, pose_7[:3])
         return result
 
-    def _match(self, uv_k2: np.ndarray, desc_kd: np.ndarray, views: np.ndarray
-               ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """(image points, world points) of the query's ratio-test matches in `views` (`desc_kd`: its
-        descriptors in the views' space, ``ReferenceViews.query_descriptors``)."""
-        refs = self.references
-        image_pts, world_pts = [], []
-        matcher = cv2.BFMatcher(cv2.NORM_L2)
+    def _match(self, query: QueryFeatures, views: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((n, 2) image points, (n, 3) world points) of the query's ratio-test matches in `views`.
+
+        Brute force per view as squared L2 distances, |q|^2 + |r|^2 - 2 q.r (the same matches as
+        OpenCV's BFMatcher.knnMatch, about 3x faster: no Python object per match), the product by
+        ``cv2.gemm``, whose threads are OpenCV's, not a BLAS pool beside onnxruntime's."""
+        refs, ratio_sq = self.references, self.config.ratio ** 2
+        desc_kd = query.descriptors_kd
+        query_sq = np.einsum("kd,kd->k", desc_kd, desc_kd)[:, None]
+        rows = np.arange(len(desc_kd))
+        image_pts, world_pts = [np.zeros((0, 2), np.float32)], [np.zeros((0, 3), np.float32)]
         for view in views:
             start, stop = refs.view_start[view], refs.view_start[view + 1]
             if len(desc_kd) == 0 or stop - start < 2:
                 continue
-            for pair in matcher.knnMatch(desc_kd, refs.view_descriptors(view), k=2):
-                if len(pair) == 2 and pair[0].distance < self.config.ratio * pair[1].distance:
-                    image_pts.append(uv_k2[pair[0].queryIdx])
-                    world_pts.append(refs.points_world[start + pair[0].trainIdx])
-        return image_pts, world_pts
+            ref_nd = refs.view_descriptors(view)
+            dist_sq = cv2.gemm(desc_kd, ref_nd, -2.0, None, 0.0, flags=cv2.GEMM_2_T)
+            dist_sq += query_sq
+            dist_sq += np.einsum("nd,nd->n", ref_nd, ref_nd)
+            best = dist_sq.argmin(axis=1)
+            best_sq = np.maximum(dist_sq[rows, best], 0)
+            dist_sq[rows, best] = np.inf
+            ok = best_sq < ratio_sq * np.maximum(dist_sq.min(axis=1), 0)
+            image_pts.append(query.uv_k2[ok])
+            world_pts.append(refs.points_world[start + best[ok]])
+        return np.concatenate(image_pts), np.concatenate(world_pts)
 
-    def _solve(self, image_pts: list[np.ndarray], world_pts: list[np.ndarray], views: np.ndarray,
-               position_m: np.ndarray) -> MatchResult:
+    def _solve(self, image_n2: np.ndarray, world_n3: np.ndarray, views: np.ndarray, position_m: np.ndarray
+               ) -> MatchResult:
         """PnP (robust, then LM on the inliers) from the 2D-3D matches; the pose is refused farther
         than `max_shift_m` from `position_m`."""
         cfg, refs = self.config, self.references
         views_t = tuple(int(v) for v in views)
-        if len(image_pts) < max(cfg.min_inliers, 4):
-            return MatchResult(None, len(image_pts), 0, views_t, "too_few_correspondences")
-        image_n2 = np.array(image_pts, np.float64)
-        world_n3 = np.array(world_pts, np.float64)
+        if len(image_n2) < max(cfg.min_inliers, 4):
+            return MatchResult(None, len(image_n2), 0, views_t, "too_few_correspondences")
+        image_n2, world_n3 = image_n2.astype(np.float64), world_n3.astype(np.float64)
         camera = refs.intrinsics.K()
         ok, rvec, tvec, inliers = cv2.solvePnPRansac(
             world_n3, image_n2, camera, None, iterationsCount=cfg.ransac_iterations,
             reprojectionError=cfg.reprojection_px, flags=cfg.pnp)
         count = 0 if inliers is None else len(inliers)
         if not ok or count < cfg.min_inliers:
-            return MatchResult(None, len(image_pts), count, views_t, "too_few_inliers")
+            return MatchResult(None, len(image_n2), count, views_t, "too_few_inliers")
         rvec, tvec = cv2.solvePnPRefineLM(world_n3[inliers[:, 0]], image_n2[inliers[:, 0]], camera, None, rvec, tvec)
         cam_from_world = cv2.Rodrigues(rvec)[0]
         t = -cam_from_world.T @ tvec.ravel()
         if position_error_m(t, position_m) > cfg.max_shift_m:
-            return MatchResult(None, len(image_pts), count, views_t, "far_from_estimate")
-        return MatchResult(np.concatenate([t, rotmat_to_quat(cam_from_world.T)]), len(image_pts), count, views_t)
+            return MatchResult(None, len(image_n2), count, views_t, "far_from_estimate")
+        return MatchResult(np.concatenate([t, rotmat_to_quat(cam_from_world.T)]), len(image_n2), count, views_t)

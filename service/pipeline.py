@@ -13,7 +13,9 @@ pose) is reported with a ``converged`` flag by a ``ConvergenceRule``.
 
 A bundle with reference views (``larpose.matching``) then matches each image against the keyframes
 nearest to the refined pose and, when PnP finds enough inliers, answers that pose instead
-(``match``; requests may turn it off).
+(``match``; requests may turn it off). The query's SIFT detection needs no pose, so it runs in a
+worker thread from the start of the request, beside preprocessing and the graphs (OpenCV and
+onnxruntime both release the GIL); only matching and PnP wait for the refined pose.
 
 One session per graph, created once, after any worker fork, with ``larpose.sessions``' options
 (intra-op threads = the caller's count; Settings: physical cores // workers - 1, at least 1).
@@ -27,8 +29,10 @@ state, so one instance serves concurrent threads.
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,7 +42,7 @@ from PIL import Image
 
 from larpose.bundle import MEMORY, REFINE_UNROLLED, BundleManifest, GraphSpec, graph_io, load_manifest
 from larpose.errors import BundleError
-from larpose.matching import Matcher, MatchResult, load_reference_views
+from larpose.matching import Matcher, MatchResult, QueryFeatures, load_reference_views
 from larpose.pose import normalize_pose, orientation_error_deg, position_error_m
 from larpose.preprocess import preprocess_image
 from larpose.sessions import cpu_session
@@ -78,8 +82,12 @@ class StageTimings:
     """Only in "paper" mode, and only when at least one iteration runs."""
     refine_ms: list[float] = field(default_factory=list)
     """One entry per iteration; iterations run in one refine_unrolled call share its time evenly."""
+    detect_ms: float | None = None
+    """SIFT detection of the batch's queries, its own duration: it runs beside preprocessing and the
+    graphs, so only what outlasts them is on the request's path (inside `match_ms`); None when not run."""
     match_ms: float | None = None
-    """Matching against the reference views and PnP, for the whole batch; None when not run."""
+    """From the end of the graphs to the end of matching and PnP (any wait for detection included),
+    for the whole batch; None when not run."""
     total_ms: float = 0.0
     """From the start of preprocessing to the end of the last stage."""
 
@@ -172,6 +180,9 @@ class Localizer:
         self.matcher = None if references is None else Matcher(references)
         """Refinement by matching, when the bundle has reference views and `use_references` (False: the
         graphs alone, what the benchmark compares with eager torch)."""
+        self._detector = None if self.matcher is None else ThreadPoolExecutor(
+            max_workers=os.cpu_count() or 1, thread_name_prefix="larpose-detect")
+        """Runs ``Matcher.features`` beside the graphs (threads start on first use)."""
         self._sessions: dict[str, ort.InferenceSession] = {}
         for name, spec in manifest.graphs.items():
             if name == REFINE_UNROLLED and not use_unrolled:
@@ -244,6 +255,8 @@ class Localizer:
         pil_images = [_as_pil(image) for image in images]
         timings = StageTimings()
         start = time.perf_counter()
+        detection = (self._detector.submit(self._detect, pil_images)
+                     if self.matcher is not None and match is not False else None)
 
         x_b3hw = np.stack([preprocess_image(image, self.manifest.preprocess) for image in pil_images])
         after_pre = time.perf_counter()
@@ -288,11 +301,12 @@ class Localizer:
             last_step_m = position_error_m(pose_b7[:, :3], input_b7[:, :3])
             last_step_deg = orientation_error_deg(pose_b7[:, 3:], input_b7[:, 3:])
         matches: list[MatchResult | None] = [None] * batch
-        if self.matcher is not None and match is not False:
+        if detection is not None:
             match_start = time.perf_counter()
+            queries, timings.detect_ms = detection.result()
             pose_b7 = pose_b7.copy()
             for i in rows:
-                matches[i] = self.matcher.refine(pil_images[i], int(scene_ids[i]), pose_b7[i])
+                matches[i] = self.matcher.refine_features(queries[i], int(scene_ids[i]), pose_b7[i])
                 if matches[i].accepted:
                     pose_b7[i] = matches[i].pose
             timings.match_ms = (time.perf_counter() - match_start) * 1e3
@@ -319,6 +333,12 @@ class Localizer:
                 match=matches[i],
             ))
         return results
+
+    def _detect(self, images: list[Image.Image]) -> tuple[list[QueryFeatures | None], float]:
+        """(``Matcher.features`` of each image, the milliseconds they took)."""
+        start = time.perf_counter()
+        queries = [self.matcher.features(image) for image in images]
+        return queries, (time.perf_counter() - start) * 1e3
 
     def _refine_call(self, feeds: dict[str, np.ndarray], pose_b7: np.ndarray, remaining: int
                      ) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:

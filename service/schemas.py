@@ -119,7 +119,12 @@ class TimingOut(_Out):
         description="the separate image encoder ('paper' bundles, when refining), ms; null otherwise"
     )
     refine_ms: list[float] = Field(description="one refine_step graph run per iteration, ms")
-    match_ms: float | None = Field(description="matching against the reference views and PnP, ms; null when not run")
+    detect_ms: float | None = Field(
+        description="SIFT detection of the query for matching, ms: it runs beside preprocessing and the graphs, so "
+                    "only what outlasts them is on the request's path (inside match_ms); null when not run")
+    match_ms: float | None = Field(
+        description="from the end of the graphs to the end of matching and PnP (any wait for detection included), "
+                    "ms; null when not run")
     total_ms: float = Field(ge=0, description="decode through the last iteration, ms (excludes HTTP I/O)")
 
 
@@ -169,8 +174,8 @@ class LocalizeResponse(_Out):
             trace=[TraceStepOut.of(i + 1, s) for i, s in enumerate(result.trace or [])] if trace else None,
             match=None if result.match is None else MatchOut.of(result.match),
             timing_ms=TimingOut(decode_ms=decode_ms, preprocess_ms=t.preprocess_ms, apr_ms=t.apr_ms,
-                                image_encode_ms=t.image_encode_ms, refine_ms=list(t.refine_ms), match_ms=t.match_ms,
-                                total_ms=decode_ms + t.total_ms),
+                                image_encode_ms=t.image_encode_ms, refine_ms=list(t.refine_ms),
+                                detect_ms=t.detect_ms, match_ms=t.match_ms, total_ms=decode_ms + t.total_ms),
             memory=MemoryOut.of(memory),
         )
 

@@ -53,7 +53,7 @@ class ServiceMetrics:
         )
         self.stage_seconds = Histogram(
             "larpose_stage_duration_seconds",
-            "per-request stage latency; 'refine' is observed once per iteration",
+            "per-request stage latency; 'refine' is observed once per iteration; 'detect' runs beside the graphs",
             ("stage",), buckets=_LATENCY_BUCKETS_S, registry=self.registry,
         )
         self.match_outcomes = Counter(
@@ -94,6 +94,8 @@ class ServiceMetrics:
             stage.labels("image_encode").observe(timings.image_encode_ms / 1e3)
         for step_ms in timings.refine_ms:
             stage.labels("refine").observe(step_ms / 1e3)
+        if timings.detect_ms is not None:
+            stage.labels("detect").observe(timings.detect_ms / 1e3)
         if timings.match_ms is not None:
             stage.labels("match").observe(timings.match_ms / 1e3)
         stage.labels("total").observe((decode_ms + timings.total_ms) / 1e3)

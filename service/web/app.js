@@ -284,6 +284,13 @@ function timing(t) {
     item.append(`${name} ${ms.toFixed(1)} ms`);
     legend.append(item);
   }
+  if (t.detect_ms !== null) {
+    // SIFT detection runs beside the graphs: its own time, not a segment of the request's path
+    const item = document.createElement("li");
+    item.className = "beside";
+    item.textContent = `detect ${t.detect_ms.toFixed(1)} ms, beside the graphs`;
+    legend.append(item);
+  }
   bar.setAttribute("aria-label", `total ${t.total_ms.toFixed(1)} ms: ` +
     stages.map(([name, ms]) => `${name} ${ms.toFixed(1)} ms`).join(", "));
 }

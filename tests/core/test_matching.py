@@ -265,3 +265,28 @@ def test_files_written_before_the_code_read_as_raw_sift(raw_references, tmp_path
     assert old.code is None and old.keyframes == KeyframeConfig(1.0, 45.0, 500, 1.0, 0, 128, 0.04)
     np.testing.assert_array_equal(old.points_world, refs.points_world)
     np.testing.assert_array_equal(old.view_descriptors(3), refs.descriptors[refs.view_start[3]:refs.view_start[4]])
+
+
+@pytest.mark.parametrize("which", ["references", "raw_references"])
+def test_matching_finds_what_opencvs_brute_force_ratio_test_finds(pipeline_dataset, scenes, which, request):
+    import cv2
+
+    refs = request.getfixturevalue(which)
+    matcher = Matcher(refs)
+    labels = load_split(pipeline_dataset, "test")
+    found = 0
+    for i in range(0, len(labels), max(1, len(labels) // 6)):
+        with Image.open(pipeline_dataset / labels.img_path[i]) as image:
+            query = matcher.features(image.convert("RGB"))
+        views = matcher.nearest_views(scenes.index(labels.scene[i]), np.concatenate([labels.t[i], labels.q[i]]), 3)
+        image_n2, world_n3 = matcher._match(query, views)
+        expected = []
+        for view in views:
+            start = refs.view_start[view]
+            for pair in cv2.BFMatcher(cv2.NORM_L2).knnMatch(query.descriptors_kd, refs.view_descriptors(view), k=2):
+                if len(pair) == 2 and pair[0].distance < matcher.config.ratio * pair[1].distance:
+                    expected.append((*query.uv_k2[pair[0].queryIdx], *refs.points_world[start + pair[0].trainIdx]))
+        assert sorted(map(tuple, np.hstack([image_n2, world_n3]).tolist())) == sorted(
+            tuple(float(v) for v in row) for row in expected)
+        found += len(expected)
+    assert found > 0

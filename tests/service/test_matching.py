@@ -43,9 +43,26 @@ def test_localizer_answers_the_pnp_pose_and_times_it(matched_bundle, training_fr
     np.testing.assert_allclose([*result.pose.position_m, *result.pose.quaternion_wxyz], result.match.pose)
     assert position_error_m(np.array(result.pose.position_m), truth[:3]) < 0.05
     assert result.timings.match_ms > 0 and result.timings.total_ms >= result.timings.match_ms
+    assert result.timings.detect_ms > 0
     unmatched = localizer.localize(image, 0, prior_pose=start, match=False)
-    assert unmatched.match is None and unmatched.timings.match_ms is None
+    assert unmatched.match is None and unmatched.timings.match_ms is None and unmatched.timings.detect_ms is None
     np.testing.assert_allclose(unmatched.pose.position_m, start[:3], atol=1e-6)
+
+
+def test_detection_beside_the_graphs_answers_what_matching_after_them_does(matched_bundle, pipeline_dataset):
+    localizer = Localizer.from_bundle(matched_bundle, threads=1)
+    labels = load_split(pipeline_dataset, "test")
+    images = []
+    for path in labels.img_path[:4]:
+        with Image.open(pipeline_dataset / path) as image:
+            images.append(image.convert("RGB"))
+    results = localizer.localize_batch(images, 1)
+    for image, result in zip(images, results):
+        refined = localizer.localize(image, 1, match=False).pose
+        after = localizer.matcher.refine(image, result.scene_id, np.array([*refined.position_m, *refined.quaternion_wxyz]))
+        assert (result.match.reason, result.match.inliers, result.match.views) == (after.reason, after.inliers, after.views)
+        if after.accepted:
+            np.testing.assert_allclose([*result.pose.position_m, *result.pose.quaternion_wxyz], after.pose, atol=1e-9)
 
 
 def test_localizer_without_reference_views_refuses_match(pipeline_bundle, training_frame):

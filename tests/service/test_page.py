@@ -133,6 +133,7 @@ def test_page_localizes_a_sample_on_the_scene_map(browser, mapped_server, tmp_pa
     # decode, preprocess, apr, 3 refinement steps, matching (the default bundle has reference views)
     assert page.locator("#timing .stage").count() == 3 + 3 + 1
     assert page.locator("#timing .stage.match").count() == 1
+    assert "beside the graphs" in page.locator("#timing-legend").inner_text()  # SIFT detection, not a segment
     assert "training cameras" in page.locator("#map-note").inner_text()
     shot = SCREENSHOT if os.environ.get("LARPOSE_UPDATE_SCREENSHOT") == "1" else tmp_path / "page.png"
     page.screenshot(path=str(shot), full_page=True)
