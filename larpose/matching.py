@@ -81,10 +81,10 @@ class MatchConfig:
     query keypoints, their matches kept); at most `views`: no second try."""
     features: int = 1000
     deg_per_m: float = 30.0
-    ratio: float = 0.8
+    ratio: float = 0.75
     reprojection_px: float = 3.0
     ransac_iterations: int = 1000
-    min_inliers: int = 15
+    min_inliers: int = 20
     max_shift_m: float = 1.0
     pnp: int = cv2.USAC_DEFAULT
     """The robust estimator ``cv2.solvePnPRansac`` runs: an OpenCV USAC method (USAC_DEFAULT: RANSAC

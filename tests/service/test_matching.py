@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from larpose.data.index import load_split
-from larpose.matching import KeyframeConfig, add_reference_views
+from larpose.matching import KeyframeConfig, MatchConfig, add_reference_views
 from larpose.pose import perturb_pose, position_error_m
 from service.pipeline import Localizer
 from tests.service.conftest import encode_image, make_settings, metric_samples, running_app
@@ -82,7 +82,7 @@ async def test_localize_route_reports_the_match(matched_bundle, training_frame):
         assert r.status_code == 200, r.text
         body = r.json()
         assert body["match"]["accepted"] and body["match"]["reason"] is None
-        assert body["match"]["inliers"] >= 15 and len(body["match"]["views"]) >= 1
+        assert body["match"]["inliers"] >= MatchConfig().min_inliers and len(body["match"]["views"]) >= 1
         assert position_error_m(np.array(body["pose"]["position_m"]), truth[:3]) < 0.05
         assert body["timing_ms"]["match_ms"] > 0
         off = await app.client.post("/v1/localize", params={"iterations": 0, "prior_pose": prior, "match": "false"},
