@@ -153,10 +153,13 @@ def _check_signature(path: Path, name: str, spec: GraphSpec, session: ort.Infere
 
 
 def _as_pil(image: Image.Image | np.ndarray) -> Image.Image:
+    """A decoded PIL image: one opened lazily is loaded here, before the detection thread and
+    preprocessing read it at once (Pillow's lazy load is not thread-safe)."""
     if isinstance(image, np.ndarray):
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
             raise ValueError(f"an image array must be uint8 (H, W, 3), got {image.dtype} {image.shape}")
         return Image.fromarray(image)
+    image.load()
     return image
 
 
