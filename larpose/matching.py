@@ -423,7 +423,7 @@ class Matcher:
         """((n, 2) image points, (n, 3) world points) of the query's ratio-test matches in `views`.
 
         Brute force per view as squared L2 distances, |q|^2 + |r|^2 - 2 q.r (the same matches as
-        OpenCV's BFMatcher.knnMatch, about 3x faster: no Python object per match), the product by
+        OpenCV's BFMatcher.knnMatch, 1.3-3x faster as measured: no Python object per match), the product by
         ``cv2.gemm``, whose threads are OpenCV's, not a BLAS pool beside onnxruntime's."""
         refs, ratio_sq = self.references, self.config.ratio ** 2
         desc_kd = query.descriptors_kd

@@ -287,7 +287,6 @@ function timing(t) {
   if (t.detect_ms !== null) {
     // SIFT detection runs beside the graphs: its own time, not a segment of the request's path
     const item = document.createElement("li");
-    item.className = "beside";
     item.textContent = `detect ${t.detect_ms.toFixed(1)} ms, beside the graphs`;
     legend.append(item);
   }
