@@ -135,6 +135,10 @@ class RPRStage:
     finetune_pae: train the PAE inside the RPR too (else frozen). flip_probability: swap a and b of a
     CamNet pair (the reference's augmentation). model.visual_encoder "shared": the frozen APR's cached
     latents are the image latents; "paper": a copy of the APR is fine-tuned on images.
+    unrolled_steps: refinement steps trained per pair in sequence; step k starts from step k-1's output
+    (detached, as RAFT's iterations) and its target is the relative pose from the query to that start, so
+    the RPR also learns the corrections it meets from its own estimates; the loss is the steps' mean.
+    1 (the reference): one regression per pair.
     """
 
     optim: OptimConfig = OptimConfig()
@@ -149,8 +153,11 @@ class RPRStage:
     s_x: float = 0.0
     s_q: float = -3.0
     eval_iterations: int = 3
+    unrolled_steps: int = 1
 
     def __post_init__(self) -> None:
+        if self.unrolled_steps < 1:
+            raise ValueError(f"unrolled_steps must be at least 1, got {self.unrolled_steps}")
         if self.pairs not in ("camnet", "perturbed", "both"):
             raise ValueError(f"pairs must be 'camnet', 'perturbed' or 'both', got {self.pairs!r}")
         if not 0 <= self.perturbed_share < 1:

@@ -11,6 +11,8 @@ CameraPoseLoss(s_x, s_q).
 - ``visual_encoder="tokens"``: as "shared", with the cached image tokens of the training images too.
 - ``visual_encoder="paper"``: the RPR owns a copy of the APR, fine-tuned jointly on augmented images.
 
+``unrolled_steps`` > 1: each pair also trains the steps that follow, from the RPR's own outputs.
+
 ``rpr_data`` (``--rpr-data``): the pairs and the latents they read come from another dataset's training
 walks of the same scenes (RUN_DIR/cache/apr_latents_rpr_frames.pt), recorded as train_config["frames"].
 
@@ -29,8 +31,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models import pose_torch
 from models.losses import CameraPoseLoss
-from models.pae_rpr import PAERPR
+from models.pae_rpr import PAERPR, query_pose
 from larpose.data.index import load_split
 from larpose.data.scene_list import SceneList
 from training.checkpoint import dataset_info, load_model
@@ -72,6 +75,23 @@ def perturbation_for(config: PerturbationConfig, latents: dict[str, np.ndarray],
         rotation_rms_deg=config.fit_scale * fitted.rotation_rms_deg,
         scale_range=fitted.scale_range,
     )
+
+
+def unrolled_steps(rpr: PAERPR, steps: int, pose_a_b7: torch.Tensor, pose_b_b7: torch.Tensor, rel_b7: torch.Tensor,
+                   scene_b: torch.Tensor, latents: tuple[torch.Tensor, torch.Tensor],
+                   memory: torch.Tensor | None = None) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """[(encoded pose, target, RPR output)] of `steps` refinement steps of the queries (ground truth
+    `pose_a_b7`) in sequence: the first from the pair's pose b with the pair's relative pose `rel_b7`
+    as target; each later one from the pose the step before yields (detached), its target the relative
+    pose from the query to it."""
+    t_a, q_a = pose_torch.split_pose(pose_a_b7)
+    out = []
+    for k in range(steps):
+        if k:
+            pose_b_b7 = query_pose(pose_b_b7, out[-1][2]).detach()
+            rel_b7 = pose_torch.join_pose(*pose_torch.relative_pose(t_a, q_a, *pose_torch.split_pose(pose_b_b7)))
+        out.append((pose_b_b7, rel_b7, rpr(pose_b_b7, scene_b, latents=latents, memory=memory)))
+    return out
 
 
 def rpr_frames(frames_dir: Path, scene_list: SceneList) -> Split:
@@ -162,13 +182,16 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
         batch = epoch_pairs(epoch).select(rows)
         pose_b = torch.from_numpy(batch.pose_b).float()
         scene = torch.from_numpy(batch.scene_id)
+        memory = None
         if stage.model.visual_encoder != "paper":
             a = torch.from_numpy(batch.index_a)
             memory = latents[MEMORY_KEY][a].float() if tokens else None
-            rel = rpr(pose_b, scene, latents=(latents["z_x_gt"][a], latents["z_q_gt"][a]), memory=memory)
+            z_img = (latents["z_x_gt"][a], latents["z_q_gt"][a])
         else:
-            rel = rpr(pose_b, scene, img_b3hw=images.train_batch(batch.index_a, epoch))
-        total, l_x, l_q = loss(rel, torch.from_numpy(batch.rel).float())
+            z_img = rpr.encode_image(images.train_batch(batch.index_a, epoch), scene)
+        steps = unrolled_steps(rpr, stage.unrolled_steps, torch.from_numpy(batch.pose_a).float(), pose_b,
+                               torch.from_numpy(batch.rel).float(), scene, z_img, memory)
+        total, l_x, l_q = (torch.stack(parts).mean() for parts in zip(*(loss(rel, target) for _, target, rel in steps)))
         return {"loss": total, "l_x": l_x, "l_q": l_q}
 
     components = {"pae": dataclasses.asdict(rpr.pae.config),

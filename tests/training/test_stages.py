@@ -333,3 +333,42 @@ def test_rpr_trains_on_frames_the_apr_never_saw(smoke_run, tiny_dataset, tmp_pat
     SceneList(("shelf", "aisle")).write(frames_dir / "scenes.json")
     with pytest.raises(DatasetFormatError, match="hold scenes"):
         rpr_frames(frames_dir, SceneList.for_dataset(tiny_dataset))
+
+
+def test_unrolled_steps_train_from_the_poses_the_refinement_yields(smoke_run, tiny_dataset, tmp_path):
+    """``rpr.unrolled_steps``: step k of a pair starts from the pose inference's refinement step gives
+    after step k-1 (no gradient through it), its target is the relative pose from the query to that
+    start (the numpy twin's), and a smoke run of 3 steps lowers the loss and records the setting."""
+    from larpose.pose import join_pose, relative_pose
+    from training import train_rpr
+
+    rpr = load_model(smoke_run / "rpr.pt", "pae_rpr").eval()
+    rng = np.random.default_rng(0)
+    n, d = 5, rpr.config.d_model
+    latents = (torch.randn(n, d), torch.randn(n, d))
+    scene = torch.from_numpy(rng.integers(0, 2, n))
+    q = rng.normal(size=(n, 2, 4))
+    q *= np.sign(q[..., :1]) / np.linalg.norm(q, axis=-1, keepdims=True)  # unit, w >= 0, as the pairs' poses
+    pose_a, pose_b = (np.concatenate([rng.normal(size=(n, 3)), q[:, i]], 1) for i in (0, 1))
+    rel = join_pose(*relative_pose(pose_a[:, :3], pose_a[:, 3:], pose_b[:, :3], pose_b[:, 3:]))
+    as_t = lambda a: torch.from_numpy(a).float()  # noqa: E731
+    with torch.no_grad():
+        steps = train_rpr.unrolled_steps(rpr, 3, as_t(pose_a), as_t(pose_b), as_t(rel), scene, latents)
+        expected_start = as_t(pose_b)
+        for k, (start, target, out) in enumerate(steps):
+            torch.testing.assert_close(start, expected_start, atol=1e-5, rtol=0)
+            s = start.double().numpy()
+            want = rel if k == 0 else join_pose(*relative_pose(pose_a[:, :3], pose_a[:, 3:], s[:, :3], s[:, 3:]))
+            np.testing.assert_allclose(target.numpy(), want, atol=1e-5)
+            torch.testing.assert_close(out, rpr(start, scene, latents=latents))
+            expected_start = rpr.refine_step(*latents, start, scene)
+    assert len(steps) == 3 and not torch.equal(steps[1][0], steps[2][0])
+    grad_steps = train_rpr.unrolled_steps(rpr.train(), 2, as_t(pose_a), as_t(pose_b), as_t(rel), scene, latents)
+    assert grad_steps[1][0].grad_fn is None and grad_steps[1][2].grad_fn is not None
+
+    run = _run_with_parents(smoke_run, tmp_path, "apr", "pae")
+    ckpt = load_checkpoint(train_rpr.main(_variant(rpr={"unrolled_steps": 3}), tiny_dataset, run), "pae_rpr")
+    history = ckpt["metrics"]["train_history"]
+    assert history[-1]["loss"] < history[0]["loss"] and ckpt["train_config"]["stage"]["unrolled_steps"] == 3
+    with pytest.raises(ValueError, match="unrolled_steps"):
+        _variant(rpr={"unrolled_steps": 0})
