@@ -157,6 +157,13 @@ def invert_relative_pose(t_rel: np.ndarray, q_rel: np.ndarray) -> tuple[np.ndarr
     return -np.asarray(t_rel), normalize_quat(quat_conjugate(np.asarray(q_rel)))
 
 
+def query_from_relative(pose: np.ndarray, rel: np.ndarray) -> np.ndarray:
+    """The query pose (..., 7), unit q w >= 0, that a relative pose `rel` (query -> `pose`, q raw)
+    implies: `rel` inverted and applied onto `pose`."""
+    t_inv, q_inv = invert_relative_pose(*split_pose(rel))
+    return join_pose(*apply_relative_pose(*split_pose(pose), t_inv, q_inv))
+
+
 def quat_mean(q: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """Chordal L2 mean rotation (4,) of unit quaternions (N, 4), optionally weighted (N,): the
     eigenvector of the largest eigenvalue of sum w q q^T (sign-blind, so q and -q agree)."""

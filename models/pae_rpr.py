@@ -75,13 +75,6 @@ class PAERPRConfig:
         return self.visual_encoder == "tokens"
 
 
-def query_pose(pose_b7: torch.Tensor, rel_b7: torch.Tensor) -> torch.Tensor:
-    """The query pose (B, 7), unit q w >= 0, that a relative pose ``rel_b7`` (query -> encoded pose, q raw)
-    implies: the relative pose inverted and applied onto the encoded ``pose_b7``."""
-    t_inv, q_inv = pose_torch.invert_relative_pose(*pose_torch.split_pose(rel_b7))
-    return pose_torch.join_pose(*pose_torch.apply_relative_pose(*pose_torch.split_pose(pose_b7), t_inv, q_inv))
-
-
 class PAERPR(nn.Module):
     """PAE-based RPR. ``pae``: the pretrained multi-scene PAE (a submodule, trainable unless the caller freezes it);
     ``visual_encoder``: an MS-Transformer (required in "paper" mode, absent in "shared" mode)."""
@@ -173,7 +166,7 @@ class PAERPR(nn.Module):
         t_b3, q_b4 = pose_torch.split_pose(pose_b7)
         pose_b7 = pose_torch.join_pose(t_b3, pose_torch.normalize_quat(q_b4))
         rel_b7 = self.relative(z_x_img, z_q_img, pose_b7, scene_b, memory)
-        return query_pose(pose_b7, rel_b7), rel_b7
+        return pose_torch.query_from_relative(pose_b7, rel_b7), rel_b7
 
     def refine_step(
         self, z_x_img: torch.Tensor, z_q_img: torch.Tensor, pose_b7: torch.Tensor, scene_b: torch.Tensor,

@@ -85,6 +85,12 @@ def invert_relative_pose(t_rel: torch.Tensor, q_rel: torch.Tensor) -> tuple[torc
     return -t_rel, normalize_quat(quat_conjugate(q_rel))
 
 
+def query_from_relative(pose: torch.Tensor, rel: torch.Tensor) -> torch.Tensor:
+    """The query pose (..., 7), unit q w >= 0, that a relative pose ``rel`` (query -> ``pose``, q raw) implies."""
+    t_inv, q_inv = invert_relative_pose(*split_pose(rel))
+    return join_pose(*apply_relative_pose(*split_pose(pose), t_inv, q_inv))
+
+
 def position_error_m(t_est: torch.Tensor, t_gt: torch.Tensor) -> torch.Tensor:
     """L2 distance (...,) in metres."""
     return (t_est - t_gt).norm(dim=-1)

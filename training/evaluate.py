@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from larpose.data.scene_list import SceneList
 from larpose.metrics import pose_errors, summarize_by_scene
-from larpose.pose import apply_relative_pose, invert_relative_pose, normalize_quat
+from larpose.pose import query_from_relative
 from models import pose_torch
 from models.ms_transformer import MSTransformer
 from models.pae_rpr import PAERPR
@@ -217,14 +217,6 @@ def retrieve_nearest(pose_est_n7: np.ndarray, scene_est: np.ndarray, train: Spli
     return rows
 
 
-def refine_from_reference(reference_n7: np.ndarray, rel_query_to_ref_n7: np.ndarray) -> np.ndarray:
-    """Query poses (N, 7) from reference poses and the regressed relative pose query -> reference:
-    invert it and apply it onto the reference (unit q, w >= 0)."""
-    t_inv, q_inv = invert_relative_pose(rel_query_to_ref_n7[:, :3], normalize_quat(rel_query_to_ref_n7[:, 3:]))
-    t, q = apply_relative_pose(reference_n7[:, :3], reference_n7[:, 3:], t_inv, q_inv)
-    return np.concatenate([t, q], axis=-1)
-
-
 RelativeFn = Callable[[torch.Tensor, np.ndarray, np.ndarray], torch.Tensor]
 """(query images (B,3,H,W), reference train rows (B,), reference scenes (B,)) -> rel query -> reference (B, 7)."""
 
@@ -241,5 +233,5 @@ def evaluate_retrieval_rpr(apr_estimates: dict[str, np.ndarray], relative: Relat
                       disable=not distributed.is_primary()):
         ref = reference_rows[batch]
         rel = relative(images.test_batch(rows[batch]), ref, train.scene_ids[ref]).double().numpy()
-        out.append(refine_from_reference(train.poses[ref].astype(np.float64), rel))
+        out.append(query_from_relative(train.poses[ref].astype(np.float64), rel))
     return np.concatenate(out)

@@ -33,7 +33,7 @@ import torch
 
 from models import pose_torch
 from models.losses import CameraPoseLoss
-from models.pae_rpr import PAERPR, query_pose
+from models.pae_rpr import PAERPR
 from larpose.data.index import load_split
 from larpose.data.scene_list import SceneList
 from training.checkpoint import dataset_info, load_model
@@ -88,7 +88,7 @@ def unrolled_steps(rpr: PAERPR, steps: int, pose_a_b7: torch.Tensor, pose_b_b7: 
     out = []
     for k in range(steps):
         if k:
-            pose_b_b7 = query_pose(pose_b_b7, out[-1][2]).detach()
+            pose_b_b7 = pose_torch.query_from_relative(pose_b_b7, out[-1][2]).detach()
             rel_b7 = pose_torch.join_pose(*pose_torch.relative_pose(t_a, q_a, *pose_torch.split_pose(pose_b_b7)))
         out.append((pose_b_b7, rel_b7, rpr(pose_b_b7, scene_b, latents=latents, memory=memory)))
     return out

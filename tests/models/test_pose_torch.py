@@ -46,6 +46,16 @@ def test_inverse_and_errors_agree(batch):
     np.testing.assert_allclose(pose_torch.orientation_error_deg(_t(q1), -_t(q1)).numpy(), 0.0, atol=1e-5)
 
 
+def test_query_from_relative_agrees_and_inverts_relative_pose(batch):
+    t1, q1, t2, q2 = batch
+    query, ref = pose.join_pose(t1, q1), pose.join_pose(t2, q2)
+    rel = pose.join_pose(*pose.relative_pose(t1, q1, t2, q2)) * np.r_[1, 1, 1, -2, -2, -2, -2]  # q raw: scaled, sign flipped
+    out_np = pose.query_from_relative(ref, rel)
+    np.testing.assert_allclose(pose_torch.query_from_relative(_t(ref), _t(rel)).numpy(), out_np, atol=1e-12)
+    np.testing.assert_allclose(out_np[:, :3], t1, atol=1e-12)
+    assert np.all(pose.orientation_error_deg(out_np[:, 3:], q1) < 1e-5) and np.all(out_np[:, 3] >= 0)
+
+
 def test_float32_twin_is_close(batch):
     t1, q1, t2, q2 = batch
     t_rel, q_rel = pose_torch.relative_pose(*(torch.from_numpy(a.astype(np.float32)) for a in batch))
