@@ -78,9 +78,9 @@ def test_default_bundle_matching_puts_its_samples_closer_than_the_graphs():
     _, graphs = _localize_samples(manifest.default_iterations)
     _, matched = _localize_samples(manifest.default_iterations, match=True)
     taken = np.array([r.match.accepted for _, r in matched])
-    # Of the seven samples five are taken (entrance's right pose is refused by the 1 m gate, pharmacy's
-    # has too few inliers). Four land within a centimetre of the truth, from the graphs' 0.2-0.9 m;
-    # stairs' is 24 cm off (its repeated steps: on the test split 4 % of the poses taken are wrong).
+    # Of the seven samples six are taken (pharmacy's has too few inliers). Five land within about a
+    # centimetre of the truth, from the graphs' 0.2-0.9 m; stairs' is 5 cm off (its repeated steps: on the
+    # test split 3 % of the poses taken are over 25 cm / 10 deg off).
     assert taken.sum() >= 4, [r.match.reason for _, r in matched]
     assert np.sum(_position_errors(matched)[taken] < 0.05) >= 4
     assert np.all(_position_errors(matched)[taken] < 0.5)
