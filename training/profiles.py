@@ -244,8 +244,9 @@ CPU = Profile(
         camnet=CamNetPairsConfig(grid_cols=32, grid_rows=24),
         finetune_pae=False,
         # Two steps a pair: on 8 validation walks a scene one refinement step lands at 7.03 / 7.23 deg (two seeds)
-        # against one step a pair's 8.02, for 1.6x the stage's time; 200 steps an epoch instead of 400 (the time of
-        # one step a pair) keep none of it, 8.06 / 8.10 deg (reports/recipe-variants.md, "Unrolled training steps").
+        # against one step a pair's 8.02, for 1.7x the stage's time (9.8 against 5.7 min, --nproc 2); 200 steps an
+        # epoch instead of 400 (one step a pair's cost) keep none of it, 8.06 / 8.10 deg (reports/recipe-variants.md,
+        # "Unrolled training steps").
         unrolled_steps=2,
     ),
     baselines=BaselineStage(
