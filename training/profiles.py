@@ -237,8 +237,8 @@ CPU = Profile(
         # split, two seeds each: after one step 0.540 / 0.539 m, 9.32 / 9.19 deg against 0.550 / 0.549 m,
         # 10.26 / 10.53 deg (APR 0.567 m / 10.98 deg).
         model=PAERPRConfig(num_layers=2, visual_encoder="tokens"),
-        # Perturbed pairs alone refine best at this scale (reports/paper-reproduction.md, "Training pairs"); four
-        # per training image make 28k pairs an epoch, so the 400-step cap applies as with CamNet pairs.
+        # Perturbed pairs alone refine best at this scale (reports/synth48/paper-reproduction.md, "Training
+        # pairs"); four per training image make 28k pairs an epoch, so the 400-step cap applies as with CamNet pairs.
         pairs="perturbed",
         perturbed_per_image=4,
         camnet=CamNetPairsConfig(grid_cols=32, grid_rows=24),

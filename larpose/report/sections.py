@@ -77,7 +77,8 @@ def setup_section(results: Results) -> list[str]:
             f"`{p['pae']['pae_input']}`; RPR {p['rpr']['model']['num_layers']} layers, "
             f"`{p['rpr']['model']['visual_encoder']}` visual encoder, `{p['rpr']['pairs']}` pairs, "
             f"{p['rpr']['optim']['epochs']} epochs of " + (f"at most {rpr_steps} steps of " if rpr_steps else "batch ")
-            + f"{p['rpr']['optim']['batch_size']}.",
+            + f"{p['rpr']['optim']['batch_size']}"
+            + (f", {unrolled} unrolled steps a pair." if (unrolled := p["rpr"].get("unrolled_steps", 1)) > 1 else "."),
             "",
         ]
     rows = []
@@ -158,14 +159,20 @@ def table2_section(results: Results) -> tuple[list[str], list[Finding]]:
     data = table2_data(results)
     if not data:
         return lines + missing("table2"), []
+    not_run = sorted(set(PAPER["table2"]) - set(data), reverse=True)
     rows = []
-    for fraction, entry in data.items():
+    for fraction in sorted(set(data) | set(not_run), reverse=True):
         ref = PAPER["table2"].get(fraction)
-        rows.append([f"{fraction:.0%}", _spread(entry["apr"]), _spread(entry["refined"]),
-                     changes(change_pair(_means(entry["refined"]), _means(entry["apr"]))),
-                     paper(ref[0]) if ref else "-", paper(ref[1]) if ref else "-"])
+        entry = data.get(fraction)
+        ours_cells = ([_spread(entry["apr"]), _spread(entry["refined"]),
+                       changes(change_pair(_means(entry["refined"]), _means(entry["apr"])))]
+                      if entry else ["not run yet", "-", "-"])
+        rows.append([f"{fraction:.0%}", *ours_cells, paper(ref[0]) if ref else "-", paper(ref[1]) if ref else "-"])
     lines += table(["training frames", "APR (ours)", "refined (ours)", "change (ours)",
                     "MS-Transformer (paper)", "with PAE-based RPR (paper)"], rows)
+    if not_run:
+        lines += ["", "_Not run yet: " + ", ".join(f"{f:.0%}" for f in not_run)
+                  + " (`larpose reproduce --data DIR --out OUT --only table2 --seeds N --run fracXX-sY`)._"]
     lines += ["", f"Paper numbers from its Table 2; the PAE README ({README_SOURCE}) lists slightly different "
               "subset rows: " + "; ".join(f"{f:.0%} {paper(a)} → {paper(b)}" for f, (a, b) in
                                            PAPER["table2_readme"].items() if f != 1.0) + ".", ""]

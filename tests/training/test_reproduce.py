@@ -243,6 +243,9 @@ def test_report_computes_table2_spread_and_comparisons(tmp_path):
             "(paper: 2 of 2)") in text
     # 100 % -> 30 %: APR (0.30 - 0.22) / 0.22 = +36.4 %, (12 - 9) / 9 = +33.3 %
     assert "the APR's errors change by +36.4 % / +33.3 %" in text
+    # the paper's fractions without a finished run are rows that say so, in order, with the paper's figures
+    assert "| 30% | 0.300 m / 12.00° |" in text.split("| 50% | not run yet | - | - | 0.18 m / 7.73° |")[1]
+    assert "_Not run yet: 70%, 50% (" in text
     assert (tmp_path / "figures" / "data_efficiency.png").is_file()
 
 
