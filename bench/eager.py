@@ -26,6 +26,7 @@ from export.graphs import build_graphs
 from larpose.bundle import BundleManifest
 from larpose.errors import CheckpointError
 from larpose.preprocess import preprocess_image
+from models.pae_rpr import with_translation_gain
 from training.checkpoint import load_model
 from training.loop import torch_threads
 
@@ -47,7 +48,7 @@ class EagerPipeline:
             raise CheckpointError(run_dir / CHECKPOINTS["rpr"],
                                   f"uses visual_encoder={self.rpr.config.visual_encoder!r}, "
                                   f"the bundle {manifest.visual_encoder!r}")
-        self.graphs = build_graphs(self.apr, self.rpr)
+        self.graphs = build_graphs(self.apr, with_translation_gain(self.rpr, manifest.translation_gain))
         self.manifest = manifest
 
     def _input(self, image: Image.Image) -> torch.Tensor:

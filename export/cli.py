@@ -10,8 +10,9 @@ import importlib.util
 import sys
 from pathlib import Path
 
-from larpose.argtypes import integer_at_least
+from larpose.argtypes import integer_at_least, unit_interval
 from larpose.errors import MissingExtraError
+from training.names import TRANSLATION_GAIN_HELP
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -31,6 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     export.add_argument("--unroll", type=integer_at_least(2), default=3,
                         help="refine steps of refine_unrolled.onnx, the graph that runs them in one call (the "
                              "service runs N steps per call while N remain, the rest through refine_step)")
+    export.add_argument("--translation-gain", type=unit_interval, default=1.0, help=TRANSLATION_GAIN_HELP)
     export.add_argument("--samples-per-scene", type=integer_at_least(1), default=1,
                         help="test-split images copied into the bundle per scene")
     export.add_argument("--data", type=Path, default=None,
@@ -60,6 +62,7 @@ def _export(args: argparse.Namespace) -> int:
         default_iterations=args.iterations,
         max_iterations=args.max_iterations,
         unroll=args.unroll,
+        translation_gain=args.translation_gain,
         samples_per_scene=args.samples_per_scene,
         data_dir=args.data,
         overwrite=args.overwrite,

@@ -64,7 +64,7 @@ from export.unroll import write_unrolled
 import models
 from models import pose_torch
 from models.ms_transformer import MSTransformer
-from models.pae_rpr import PAERPR
+from models.pae_rpr import PAERPR, with_translation_gain
 from training.checkpoint import load_checkpoint
 from training.loop import parent_record
 from training.transforms import ImageConfig, load_rgb, test_transform
@@ -334,6 +334,7 @@ def main(
     default_iterations: int = 3,
     max_iterations: int = 10,
     unroll: int = 3,
+    translation_gain: float = 1.0,
     samples_per_scene: int = 1,
     data_dir: str | Path | None = None,
     overwrite: bool = False,
@@ -343,6 +344,8 @@ def main(
     `data_dir`: the dataset the run was trained on (default: the folder recorded in the
     checkpoints); its labels must hash as recorded. Samples come from its test split.
     `unroll`: N of the refine_unrolled graph (N refine steps in one call; 2 <= N <= max_iterations).
+    `translation_gain`: the refine graphs' share of the regressed translation (``PAERPR.translation_gain``),
+    recorded as the manifest's ``training.rpr.translation_gain``.
     """
     if samples_per_scene < 1:
         raise ValueError(f"samples_per_scene must be >= 1, got {samples_per_scene}")
@@ -351,6 +354,7 @@ def main(
         raise BundleError(out_dir, "already exists; pass --overwrite to replace it")
     started = time.perf_counter()
     run = load_run(run_dir)
+    with_translation_gain(run.rpr, translation_gain)
     recorded = run.checkpoints["apr"]["dataset"]
     data_dir = Path(data_dir if data_dir is not None else recorded["dir"])
     if not data_dir.is_dir():
@@ -372,10 +376,13 @@ def main(
         | ({"components": ckpt["components"]} if "components" in ckpt else {})
         for stage, ckpt in run.checkpoints.items()
     }
+    training["rpr"]["translation_gain"] = run.rpr.translation_gain
     export_models(
         run.apr, run.rpr, out_dir, scenes=run.scenes, image=run.image, samples=samples,
         train_labels=load_split(data_dir, "train"), training=training,
-        dataset=DatasetInfo(name=data_dir.resolve().name, hash=recorded["hash"]), metrics=run_metrics(run),
+        dataset=DatasetInfo(name=data_dir.resolve().name, hash=recorded["hash"]),
+        # rpr.pt's figures are of the full steps; graphs with another gain get theirs from bench.bundle_accuracy.
+        metrics=run_metrics(run) if translation_gain == 1.0 else None,
         quantize=quantize, default_iterations=default_iterations, max_iterations=max_iterations, unroll=unroll,
         overwrite=overwrite,
     )

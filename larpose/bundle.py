@@ -298,6 +298,12 @@ class BundleManifest(_Strict):
         spec = self.graphs.get(REFINE_UNROLLED)
         return None if spec is None else int(spec.outputs[0].shape[1])
 
+    @property
+    def translation_gain(self) -> float:
+        """The share of the regressed translation the refine graphs apply (``training.rpr.translation_gain``;
+        1 in bundles exported before it was recorded)."""
+        return float(self.training.get("rpr", {}).get("translation_gain", 1.0))
+
     def scene_id(self, name: str) -> int:
         """Index of scene `name`; ValueError listing the known scenes otherwise."""
         try:

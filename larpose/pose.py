@@ -157,11 +157,12 @@ def invert_relative_pose(t_rel: np.ndarray, q_rel: np.ndarray) -> tuple[np.ndarr
     return -np.asarray(t_rel), normalize_quat(quat_conjugate(np.asarray(q_rel)))
 
 
-def query_from_relative(pose: np.ndarray, rel: np.ndarray) -> np.ndarray:
+def query_from_relative(pose: np.ndarray, rel: np.ndarray, translation_gain: float = 1.0) -> np.ndarray:
     """The query pose (..., 7), unit q w >= 0, that a relative pose `rel` (query -> `pose`, q raw)
-    implies: `rel` inverted and applied onto `pose`."""
+    implies: `rel` inverted and applied onto `pose`. `translation_gain` scales the translation applied
+    (1: all of it; 0: the query keeps `pose`'s position and takes the relative rotation only)."""
     t_inv, q_inv = invert_relative_pose(*split_pose(rel))
-    return join_pose(*apply_relative_pose(*split_pose(pose), t_inv, q_inv))
+    return join_pose(*apply_relative_pose(*split_pose(pose), translation_gain * t_inv, q_inv))
 
 
 def quat_mean(q: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:

@@ -77,10 +77,17 @@ class PAERPRConfig:
 
 class PAERPR(nn.Module):
     """PAE-based RPR. ``pae``: the pretrained multi-scene PAE (a submodule, trainable unless the caller freezes it);
-    ``visual_encoder``: an MS-Transformer (required in "paper" mode, absent in "shared" mode)."""
+    ``visual_encoder``: an MS-Transformer (required in "paper" mode, absent in "shared" mode).
+
+    ``translation_gain`` (not in the reference; 1 is the reference's step): the fraction of the regressed relative
+    translation a refinement step applies; 0 keeps the encoded pose's position and refines the orientation alone.
+    An inference setting, not a training one: training reads ``relative``, never the step, so checkpoints do not
+    record it and a trained RPR is evaluated or exported with any gain (``with_translation_gain``).
+    """
 
     def __init__(self, config: PAERPRConfig, pae: PoseAutoEncoder, visual_encoder: MSTransformer | None = None):
         super().__init__()
+        self.translation_gain = 1.0
         if (config.visual_encoder == "paper") != (visual_encoder is not None):
             raise ValueError(
                 f"visual_encoder={config.visual_encoder!r} needs "
@@ -161,12 +168,13 @@ class PAERPR(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(refined pose (B, 7) with unit q, w >= 0; raw relative pose (B, 7) query -> input pose).
 
-        The input q is normalised before encoding (the reference does so between iterations).
+        The input q is normalised before encoding (the reference does so between iterations); the relative
+        translation is applied scaled by ``translation_gain``.
         """
         t_b3, q_b4 = pose_torch.split_pose(pose_b7)
         pose_b7 = pose_torch.join_pose(t_b3, pose_torch.normalize_quat(q_b4))
         rel_b7 = self.relative(z_x_img, z_q_img, pose_b7, scene_b, memory)
-        return pose_torch.query_from_relative(pose_b7, rel_b7), rel_b7
+        return pose_torch.query_from_relative(pose_b7, rel_b7, self.translation_gain), rel_b7
 
     def refine_step(
         self, z_x_img: torch.Tensor, z_q_img: torch.Tensor, pose_b7: torch.Tensor, scene_b: torch.Tensor,
@@ -192,3 +200,12 @@ class PAERPR(nn.Module):
         if latents is None:
             latents = self.encode_image(img_b3hw, scene_b)
         return self.relative(latents[0], latents[1], pose_b7, scene_b, memory)
+
+
+def with_translation_gain(rpr: PAERPR, gain: float) -> PAERPR:
+    """``rpr`` itself, its refinement steps now applying ``gain`` (in [0, 1]) of the regressed translation (the
+    weights, and what ``relative`` regresses, unchanged)."""
+    if not 0.0 <= gain <= 1.0:
+        raise ValueError(f"translation_gain must be in [0, 1], got {gain}")
+    rpr.translation_gain = float(gain)
+    return rpr

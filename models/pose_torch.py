@@ -85,9 +85,12 @@ def invert_relative_pose(t_rel: torch.Tensor, q_rel: torch.Tensor) -> tuple[torc
     return -t_rel, normalize_quat(quat_conjugate(q_rel))
 
 
-def query_from_relative(pose: torch.Tensor, rel: torch.Tensor) -> torch.Tensor:
-    """The query pose (..., 7), unit q w >= 0, that a relative pose ``rel`` (query -> ``pose``, q raw) implies."""
+def query_from_relative(pose: torch.Tensor, rel: torch.Tensor, translation_gain: float = 1.0) -> torch.Tensor:
+    """The query pose (..., 7), unit q w >= 0, that a relative pose ``rel`` (query -> ``pose``, q raw) implies;
+    ``translation_gain`` scales the translation applied (0: ``pose``'s position kept)."""
     t_inv, q_inv = invert_relative_pose(*split_pose(rel))
+    if translation_gain != 1.0:  # a Python constant: exported graphs hold no op for the default
+        t_inv = translation_gain * t_inv
     return join_pose(*apply_relative_pose(*split_pose(pose), t_inv, q_inv))
 
 

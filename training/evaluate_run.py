@@ -40,7 +40,7 @@ from larpose.errors import CheckpointError, DatasetFormatError
 from larpose.fsio import atomic_write_json, atomic_write_text
 from larpose.metrics import pose_errors
 from models.ms_transformer import MSTransformer
-from models.pae_rpr import PAERPR
+from models.pae_rpr import PAERPR, with_translation_gain
 from larpose.provenance import dataset_labels_hash, file_sha256
 from training.checkpoint import check_same_dataset, dataset_info, load_checkpoint, load_model, versions
 from training.datasets import FrameImages, Split, load_dataset
@@ -162,11 +162,11 @@ def write_frames_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[
 
 def main(run_dir: str | Path, data_dir: str | Path, *, iterations: int = 3, split: SplitName = "test",
          out: str | Path | None = None, threads: int | None = None, batch_size: int | None = None,
-         frames_from: str | Path | None = None) -> Path:
+         frames_from: str | Path | None = None, translation_gain: float = 1.0) -> Path:
     """Evaluate RUN_DIR on `split` of DIR (or of `frames_from`, a folder of the same scenes, e.g.
     held-out test walks; DIR stays the training data) into `out` (default RUN_DIR/eval, or
     RUN_DIR/eval-<frames_from's name>, so held-out figures never replace the split's own); returns
-    the summary JSON's path."""
+    the summary JSON's path. `translation_gain`: the refinement steps' (``PAERPR.translation_gain``)."""
     if iterations < 0:
         raise ValueError(f"iterations must be >= 0, got {iterations}")
     if split not in SPLITS:
@@ -179,6 +179,8 @@ def main(run_dir: str | Path, data_dir: str | Path, *, iterations: int = 3, spli
     start = time.perf_counter()
     scene_list = SceneList.for_dataset(data_dir)
     run = load_run(run_dir, data_dir, scene_list, with_rpr=iterations > 0)
+    if run.rpr is not None:
+        with_translation_gain(run.rpr, translation_gain)
     splits = dict(zip(SPLITS, load_dataset(data_dir, run.subset, run.seed, with_val=True)[1:]))
     frames_dir = Path(frames_from) if frames_from is not None else data_dir
     if frames_from is not None:
@@ -206,6 +208,7 @@ def main(run_dir: str | Path, data_dir: str | Path, *, iterations: int = 3, spli
         "frames_dir": str(frames_dir),
         "frames": len(frames),
         "iterations": iterations,
+        "translation_gain": run.rpr.translation_gain if run.rpr is not None else None,
         "methods": metrics,
         "headline": {k: {"position_m": p, "orientation_deg": r} for k, (p, r) in lines.items()},
         "ratio_to_chance": ratio_to_chance(lines),

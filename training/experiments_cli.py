@@ -12,10 +12,9 @@ import argparse
 import importlib.util
 from pathlib import Path
 
-from larpose.argtypes import integer_at_least
+from larpose.argtypes import integer_at_least, unit_interval
 from larpose.errors import MissingExtraError
-from training.names import PROFILE_NAMES, SELECTIONS
-
+from training.names import PROFILE_NAMES, SELECTIONS, TRANSLATION_GAIN_HELP
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -40,6 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                           help="torch CPU threads (default: torch's)")
     evaluate.add_argument("--batch-size", type=integer_at_least(1), default=None,
                           help="inference batch (default: the run's eval_batch_size)")
+    evaluate.add_argument("--translation-gain", type=unit_interval, default=1.0, help=TRANSLATION_GAIN_HELP)
     evaluate.set_defaults(handler=_eval)
 
     reproduce = subparsers.add_parser(
@@ -76,7 +76,8 @@ def _eval(args: argparse.Namespace) -> int:
     from training.evaluate_run import main
 
     print(main(args.run_dir, args.data, iterations=args.iterations, split=args.split, out=args.out,
-               threads=args.threads, batch_size=args.batch_size, frames_from=args.frames_from))
+               threads=args.threads, batch_size=args.batch_size, frames_from=args.frames_from,
+               translation_gain=args.translation_gain))
     return 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import PurePath
 
 import numpy as np
 
@@ -51,7 +52,7 @@ def setup_section(results: Results) -> list[str]:
         last = results.invocations[-1]
         data = last["dataset"]
         lines += [
-            f"- Dataset: `{data['dir']}`, labels hash `{data['hash']}`: {len(data['scenes'])} scenes "
+            f"- Dataset: `{PurePath(data['dir']).name}`, labels hash `{data['hash']}`: {len(data['scenes'])} scenes "
             f"({', '.join(data['scenes'])}), {data['train_frames']} training and {data['test_frames']} test frames.",
             f"- Profile `{last['profile']}`, {last['iterations']} refinement iterations, "
             + (f"seeds 0..{last['seeds'] - 1}" if last["seeds"] > 1 else "seed 0") + " for Table 2.",

@@ -253,3 +253,23 @@ def test_eager_pipeline_of_a_tokens_bundle_matches_its_onnx_graphs(pipeline_toke
         served, _ = sessions.naive(image, 2)
     np.testing.assert_allclose(once, naive, atol=1e-5)
     np.testing.assert_allclose(once, served, atol=1e-3)
+
+
+def test_eager_pipeline_applies_the_bundles_translation_gain(pipeline_tokens_run, tmp_path):
+    """The eager twin of a bundle exported with --translation-gain 0 keeps the APR's position, as its graphs do."""
+    from PIL import Image
+
+    from bench.eager import EagerPipeline
+    from bench.sessions import GraphSessions
+    from export.export_bundle import main as export
+
+    bundle = export(pipeline_tokens_run, tmp_path / "kept", translation_gain=0.0)
+    manifest = load_manifest(bundle)
+    eager = EagerPipeline(pipeline_tokens_run, manifest)
+    with Image.open(bundle / manifest.samples[0].file) as image:
+        image = image.convert("RGB")
+        kept, _ = eager.localize(image, 2, threads=1)
+        apr, _ = eager.localize(image, 0, threads=1)
+        served, _ = GraphSessions(bundle, manifest, threads=1).naive(image, 2)
+    np.testing.assert_allclose(kept[:3], apr[:3], atol=1e-6)
+    np.testing.assert_allclose(kept, served, atol=1e-3)

@@ -4,7 +4,7 @@ import argparse
 
 import pytest
 
-from larpose.argtypes import fraction, integer_at_least, positive_float
+from larpose.argtypes import fraction, integer_at_least, positive_float, unit_interval
 
 
 def test_integer_at_least():
@@ -30,13 +30,22 @@ def test_fraction():
             fraction(text)
 
 
+def test_unit_interval():
+    assert unit_interval("0") == 0.0 and unit_interval("1") == 1.0 and unit_interval("0.5") == 0.5
+    for text in ("-0.1", "1.5", "nan", "half"):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected a number in \\[0, 1\\]"):
+            unit_interval(text)
+
+
 def test_commands_refuse_a_zero_count():
     from larpose.cli import main
 
     for argv in (["export", "run", "--out", "b", "--iterations", "0"], ["bench", "--repeats", "0"],
                  ["reproduce", "--data", "d", "--out", "o", "--seeds", "0"],
                  ["train", "all", "--data", "d", "--out", "o", "--nproc", "0"],
-                 ["train", "all", "--data", "d", "--out", "o", "--set", "epochs"]):
+                 ["train", "all", "--data", "d", "--out", "o", "--set", "epochs"],
+                 ["export", "run", "--out", "b", "--translation-gain", "2"],
+                 ["eval", "run", "--data", "d", "--translation-gain", "-1"]):
         with pytest.raises(SystemExit) as exit_info:
             main(argv)
         assert exit_info.value.code == 2, argv

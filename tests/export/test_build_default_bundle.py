@@ -42,17 +42,17 @@ def test_builds_checks_and_installs_the_int8_bundle(tmp_path, pipeline_dataset, 
     out = shutil.copytree(pipeline_bundle, tmp_path / "installed")  # an older bundle in place
     before = _digest(out)
 
-    done = _run(work, out, MAX_MB="1", QUANTIZE="none")
+    done = _run(work, out, MAX_MB="1", QUANTIZE="none", TRANSLATION_GAIN="1")
     assert done.returncode == 1, done.stderr
     assert "over MAX_MB=1 MB" in done.stderr
     assert _digest(out) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["installed", "work"]  # no staged copy left
 
-    done = _run(work, out)
+    done = _run(work, out, TRANSLATION_GAIN="1")  # the fixture bundle's gain, so it is kept
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip().splitlines()[-1] == str(out)
     assert "1. data synth: " in done.stderr and "kept" in done.stderr  # the fixtures were reused
-    assert "4. export: " in done.stderr
+    assert "4. export: " in done.stderr and "TRANSLATION_GAIN=1, kept" in done.stderr
     fp32, installed = load_manifest(work / "bundle-fp32"), load_manifest(out, verify=True)
     assert installed.quantized is True
     assert _digest(out) == _digest(work / "bundle-int8")
@@ -76,6 +76,17 @@ def test_builds_checks_and_installs_the_int8_bundle(tmp_path, pipeline_dataset, 
         torch_mom = torch_test[method]["mean_of_medians"]
         assert onnx_mom["position_m"] == pytest.approx(torch_mom["position_m"], abs=1e-3)
         assert onnx_mom["orientation_deg"] == pytest.approx(torch_mom["orientation_deg"], abs=1e-2)
+
+    # The default gain, 0, is not the kept bundle's: it is exported again, its steps keeping the APR's position.
+    done = _run(work, out)
+    assert done.returncode == 0, done.stderr
+    assert f"4. export {work / 'run'} -> {work / 'bundle-fp32'}" in done.stderr
+    installed = load_manifest(out, verify=True)
+    assert installed.training["rpr"]["translation_gain"] == 0.0
+    methods = json.loads((work / "accuracy.json").read_text())["bundle"]["methods"]
+    assert installed.default_iterations == 1
+    assert methods["refined_1"]["mean_of_medians"]["position_m"] == pytest.approx(
+        methods["apr"]["mean_of_medians"]["position_m"], abs=1e-6)
 
 
 def test_rejects_an_unknown_quantization(tmp_path):

@@ -95,6 +95,21 @@ def test_manifest_describes_the_run(pipeline_bundle, pipeline_run, pipeline_data
         assert plan.frames == int((train.scene == name).sum())
 
 
+def test_translation_gain_is_baked_into_the_refine_graphs(pipeline_bundle, pipeline_run, tmp_path):
+    kept = main(pipeline_run, tmp_path / "kept", translation_gain=0.0)
+    manifest = load_manifest(kept, verify=True)
+    assert manifest.training["rpr"]["translation_gain"] == 0.0 and manifest.translation_gain == 0.0
+    assert manifest.metrics is None  # rpr.pt's figures are of gain-1 steps
+    assert load_manifest(pipeline_bundle).translation_gain == 1.0
+    full, kept = (Localizer.from_bundle(b, threads=1) for b in (pipeline_bundle, kept))
+    for sample in manifest.samples[:2]:
+        image = load_rgb(tmp_path / "kept" / sample.file)
+        want, got = full.localize(image, iterations=3), kept.localize(image, iterations=3)
+        np.testing.assert_allclose(got.pose.position_m, got.apr_pose.position_m, atol=1e-5)
+        np.testing.assert_allclose(got.apr_pose.position_m, want.apr_pose.position_m, atol=1e-5)
+        assert np.abs(np.subtract(want.pose.position_m, want.apr_pose.position_m)).max() > 1e-4
+
+
 def test_manifest_round_trips_through_json(pipeline_bundle):
     manifest = load_manifest(pipeline_bundle)
     text = (pipeline_bundle / "manifest.json").read_text()

@@ -10,7 +10,7 @@ torch = pytest.importorskip("torch")
 from larpose import pose as np_pose  # noqa: E402
 from models import pose_torch  # noqa: E402
 from models.ms_transformer import MSTransformer  # noqa: E402
-from models.pae_rpr import PAERPR, PAERPRConfig  # noqa: E402
+from models.pae_rpr import PAERPR, PAERPRConfig, with_translation_gain  # noqa: E402
 from models.pose_autoencoder import PAEConfig, PoseAutoEncoder  # noqa: E402
 from tests.models.conftest import NUM_SCENES  # noqa: E402
 
@@ -73,6 +73,21 @@ def test_refine_step_is_pose_composed_with_inverted_relative():
     torch.testing.assert_close(rpr.refine_step(z_x, z_q, raw_pose, scene), refined)
     assert torch.all(refined[:, 3] >= 0)
     torch.testing.assert_close(refined[:, 3:].norm(dim=1), torch.ones(3))
+
+
+@pytest.mark.parametrize("gain", [0.0, 0.25])
+def test_translation_gain_scales_the_step_and_leaves_what_is_regressed(gain):
+    rpr = _rpr()
+    z_x, z_q, pose, scene = _inputs()
+    with torch.no_grad():
+        full, rel = rpr.refine_step_with_relative(z_x, z_q, pose, scene)
+        assert rpr.translation_gain == 1.0 and with_translation_gain(rpr, gain) is rpr and rpr.translation_gain == gain
+        scaled, rel_scaled = rpr.refine_step_with_relative(z_x, z_q, pose, scene)
+    torch.testing.assert_close(rel_scaled, rel)  # the same regression, only the step changes
+    torch.testing.assert_close(scaled[:, 3:], full[:, 3:])
+    torch.testing.assert_close(scaled[:, :3], pose[:, :3] + gain * (full[:, :3] - pose[:, :3]))
+    with pytest.raises(ValueError, match="translation_gain"):
+        with_translation_gain(rpr, 1.5)
 
 
 def test_refine_step_recovers_the_query_from_an_exact_relative_pose(rng):

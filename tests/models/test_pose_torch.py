@@ -56,6 +56,18 @@ def test_query_from_relative_agrees_and_inverts_relative_pose(batch):
     assert np.all(pose.orientation_error_deg(out_np[:, 3:], q1) < 1e-5) and np.all(out_np[:, 3] >= 0)
 
 
+def test_query_from_relative_translation_gain_agrees_and_keeps_the_rotation(batch):
+    t1, q1, t2, q2 = batch
+    ref = pose.join_pose(t2, q2)
+    rel = pose.join_pose(*pose.relative_pose(t1, q1, t2, q2))
+    full = pose.query_from_relative(ref, rel)
+    for gain in (0.0, 0.4):
+        out_np = pose.query_from_relative(ref, rel, gain)
+        np.testing.assert_allclose(pose_torch.query_from_relative(_t(ref), _t(rel), gain).numpy(), out_np, atol=1e-12)
+        np.testing.assert_allclose(out_np[:, :3], t2 + gain * (t1 - t2), atol=1e-12)
+        np.testing.assert_allclose(out_np[:, 3:], full[:, 3:], atol=1e-12)
+
+
 def test_float32_twin_is_close(batch):
     t1, q1, t2, q2 = batch
     t_rel, q_rel = pose_torch.relative_pose(*(torch.from_numpy(a.astype(np.float32)) for a in batch))

@@ -170,6 +170,21 @@ def test_failed_estimates_are_infinite_errors_in_the_csv_and_the_summary():
     assert summary["scenes"]["b"]["median_position_m"] == pytest.approx(0.02)
 
 
+def test_eval_with_translation_gain_zero_refines_the_orientation_alone(smoke_run, tiny_dataset, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(smoke_run, run, ignore=shutil.ignore_patterns("cache", "pairs"))
+    assert cli_main(["eval", str(run), "--data", str(tiny_dataset), "--iterations", "2", "--threads", "1",
+                     "--translation-gain", "0", "--out", str(tmp_path / "kept")]) == 0
+    summary = json.loads((tmp_path / "kept" / "test_summary.json").read_text())
+    assert summary["translation_gain"] == 0.0
+    rows = _read_csv(tmp_path / "kept" / "test_frames.csv")
+    column = lambda method, part, n: np.array([[float(r[f"{method}_{part}{i}"]) for i in range(1, n + 1)] for r in rows])
+    for method in ("refined_2", "nearest_refined_2"):
+        start = "apr" if method == "refined_2" else "nearest"
+        np.testing.assert_allclose(column(method, "t", 3), column(start, "t", 3), atol=1e-6)
+        assert np.abs(column(method, "q", 4) - column(start, "q", 4)).max() > 1e-4  # the orientation moves
+
+
 def test_eval_refuses_an_rpr_trained_on_other_checkpoints(smoke_run, tiny_dataset, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(smoke_run, run, ignore=shutil.ignore_patterns("cache", "pairs"))
