@@ -160,13 +160,14 @@ def confidence(localizer: Localizer, images, truth, rng) -> dict[str, Any]:
         "by_converged": _split_by(converged, pos, rot),
         "last_step_quartiles_m": np.quantile(step_m, [0.25, 0.5, 0.75]).tolist(),
         "last_step_quartiles_deg": np.quantile(step_deg, [0.25, 0.5, 0.75]).tolist(),
-        "rank_correlation": {
+        # null where a signal is constant over the frames (gain 0: every last step moves 0 m): no ranking.
+        "rank_correlation": {name: None if np.isnan(value) else value for name, value in {
             "last_step_m_vs_position_error": rank_correlation(step_m, pos),
             "last_step_deg_vs_orientation_error": rank_correlation(step_deg, rot),
             "spread_m_vs_position_error": rank_correlation(spread_m, pos),
             "spread_deg_vs_orientation_error": rank_correlation(spread_deg, rot),
             "scene_probability_vs_position_error": rank_correlation(scene_p, pos),
-        },
+        }.items()},
         "spread": {"starts": SPREAD_STARTS, "offset_m": SPREAD_OFFSET[0], "offset_deg": SPREAD_OFFSET[1],
                    "median_m": float(np.median(spread_m)), "median_deg": float(np.median(spread_deg))},
     }
@@ -174,7 +175,8 @@ def confidence(localizer: Localizer, images, truth, rng) -> dict[str, Any]:
     print(f"confidence after {iterations} iterations from the APR: converged "
           + "; ".join(f"{k} {v['frames']} frames" + (f" {v['median_position_m']:.3f} m / {v['median_orientation_deg']:.2f} deg"
                       if v["frames"] else "") for k, v in c.items()))
-    print("rank correlation: " + ", ".join(f"{k} {v:+.3f}" for k, v in out["rank_correlation"].items()))
+    print("rank correlation: " + ", ".join(f"{k} " + ("none (constant)" if v is None else f"{v:+.3f}")
+                                           for k, v in out["rank_correlation"].items()))
     return out
 
 

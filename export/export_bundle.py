@@ -71,8 +71,10 @@ from training.transforms import ImageConfig, load_rgb, test_transform
 
 log = logging.getLogger(__name__)
 
-OPSET = 18
-"""The exporter's native opset (torchlib is written at 18): no version conversion step."""
+OPSET = 20
+"""ONNX opset of every graph: 20 for its ``Gelu`` operator (torchlib exports ``F.gelu`` as one node, which
+onnxruntime runs as one kernel; at 18 it is five, Div, Erf, Add, Mul, Mul, left unfused next to int8 matrix
+products)."""
 EXPORT_PACKAGES = ("larpose", "python", "torch", "onnx", "onnxscript", "onnxruntime", "numpy")
 """The versions a manifest records."""
 STAGE_FILES = {"apr": "apr.pt", "pae": "pae.pt", "rpr": "rpr.pt"}

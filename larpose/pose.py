@@ -43,22 +43,28 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
     return q * np.array([1, -1, -1, -1], dtype=q.dtype)
 
 
+def _hamilton_table() -> np.ndarray:
+    table = np.zeros((4, 4, 4))
+    for i, j, k, sign in [(0, 0, 0, 1), (1, 1, 0, -1), (2, 2, 0, -1), (3, 3, 0, -1),
+                          (0, 1, 1, 1), (1, 0, 1, 1), (2, 3, 1, 1), (3, 2, 1, -1),
+                          (0, 2, 2, 1), (1, 3, 2, -1), (2, 0, 2, 1), (3, 1, 2, 1),
+                          (0, 3, 3, 1), (1, 2, 3, 1), (2, 1, 3, -1), (3, 0, 3, 1)]:
+        table[i, j, k] = sign
+    return table
+
+
+HAMILTON = _hamilton_table()
+"""(4, 4, 4) signs of the Hamilton product: (q1 * q2)_k = sum_ij q1_i q2_j HAMILTON[i, j, k] (w first).
+As a table the product is one outer product and one matrix product, a handful of graph nodes (the torch
+twin's form inside the refine graphs) instead of sixteen products and twelve sums."""
+
+
 def quat_multiply(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     """Hamilton product q1 * q2 (rotation q2 first, then q1), w first, not renormalised."""
     q1, q2 = np.asarray(q1), np.asarray(q2)
     _check_last("q1", q1, 4)
     _check_last("q2", q2, 4)
-    w1, x1, y1, z1 = np.moveaxis(q1, -1, 0)
-    w2, x2, y2, z2 = np.moveaxis(q2, -1, 0)
-    return np.stack(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ],
-        axis=-1,
-    )
+    return np.einsum("...i,...j,ijk->...k", q1, q2, HAMILTON.astype(np.result_type(q1, q2)))
 
 
 def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
@@ -160,9 +166,12 @@ def invert_relative_pose(t_rel: np.ndarray, q_rel: np.ndarray) -> tuple[np.ndarr
 def query_from_relative(pose: np.ndarray, rel: np.ndarray, translation_gain: float = 1.0) -> np.ndarray:
     """The query pose (..., 7), unit q w >= 0, that a relative pose `rel` (query -> `pose`, q raw)
     implies: `rel` inverted and applied onto `pose`. `translation_gain` scales the translation applied
-    (1: all of it; 0: the query keeps `pose`'s position and takes the relative rotation only)."""
-    t_inv, q_inv = invert_relative_pose(*split_pose(rel))
-    return join_pose(*apply_relative_pose(*split_pose(pose), translation_gain * t_inv, q_inv))
+    (1: all of it; 0: the query keeps `pose`'s position and takes the relative rotation only).
+
+    One normalisation, of the product: q_pose * conj(q_rel) scaled by any positive factor is the same
+    rotation, so normalising its factors first (as invert then apply would) changes nothing."""
+    (t_pose, q_pose), (t_rel, q_rel) = split_pose(pose), split_pose(rel)
+    return join_pose(t_pose - translation_gain * t_rel, normalize_quat(quat_multiply(q_pose, quat_conjugate(q_rel))))
 
 
 def quat_mean(q: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:

@@ -3,8 +3,8 @@
 DETR-style layers (batch first, (B, N, D)); differences from ``torch.nn.TransformerEncoderLayer``/``DecoderLayer``:
 - optional positions are added to queries and keys, never to values (``pos`` on memory, ``query_pos`` on targets);
 - one ``norm_first`` flag picks pre-norm (MS-Transformer) or post-norm (the reference RPR, stock PyTorch layer);
-- attention is written with ``scaled_dot_product_attention`` (no fused fast path), so eval and export trace the
-  same ops.
+- attention is written out (scaled scores, softmax, dropout, weighted sum), so eval and export trace the same ops;
+  ``scaled_dot_product_attention`` trains no faster here and exports a dozen shape nodes around its key transpose.
 """
 
 from __future__ import annotations
@@ -41,7 +41,8 @@ class MultiHeadAttention(nn.Module):
         q = self._heads(self.q_proj(query_bnd))
         k = self._heads(self.k_proj(key_bmd))
         v = self._heads(self.v_proj(value_bmd))
-        out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        weights = torch.softmax((q * q.shape[-1] ** -0.5) @ k.transpose(-2, -1), dim=-1)
+        out = F.dropout(weights, self.dropout, self.training) @ v
         b, h, n, dh = out.shape
         return self.out_proj(out.transpose(1, 2).reshape(b, n, h * dh))
 

@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import torch
 
+from larpose.pose import HAMILTON
+
 _EPS = 1e-12
+_HAMILTON_16x4 = torch.from_numpy(HAMILTON.reshape(16, 4))
 
 
 def normalize_quat(q: torch.Tensor) -> torch.Tensor:
@@ -24,18 +27,10 @@ def quat_conjugate(q: torch.Tensor) -> torch.Tensor:
 
 
 def quat_multiply(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
-    """Hamilton product q1 * q2, w first, not renormalised."""
-    w1, x1, y1, z1 = q1.unbind(-1)
-    w2, x2, y2, z2 = q2.unbind(-1)
-    return torch.stack(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ],
-        dim=-1,
-    )
+    """Hamilton product q1 * q2, w first, not renormalised: one outer product and one matrix product
+    (``larpose.pose.HAMILTON``), five graph nodes once exported."""
+    outer = (q1.unsqueeze(-1) * q2.unsqueeze(-2)).flatten(-2)
+    return outer @ _HAMILTON_16x4.to(outer.dtype)
 
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
@@ -87,11 +82,12 @@ def invert_relative_pose(t_rel: torch.Tensor, q_rel: torch.Tensor) -> tuple[torc
 
 def query_from_relative(pose: torch.Tensor, rel: torch.Tensor, translation_gain: float = 1.0) -> torch.Tensor:
     """The query pose (..., 7), unit q w >= 0, that a relative pose ``rel`` (query -> ``pose``, q raw) implies;
-    ``translation_gain`` scales the translation applied (0: ``pose``'s position kept)."""
-    t_inv, q_inv = invert_relative_pose(*split_pose(rel))
+    ``translation_gain`` scales the translation applied (0: ``pose``'s position kept). One normalisation, of
+    the product (as ``larpose.pose.query_from_relative``)."""
+    (t_pose, q_pose), (t_rel, q_rel) = split_pose(pose), split_pose(rel)
     if translation_gain != 1.0:  # a Python constant: exported graphs hold no op for the default
-        t_inv = translation_gain * t_inv
-    return join_pose(*apply_relative_pose(*split_pose(pose), t_inv, q_inv))
+        t_rel = translation_gain * t_rel
+    return join_pose(t_pose - t_rel, normalize_quat(quat_multiply(q_pose, quat_conjugate(q_rel))))
 
 
 def position_error_m(t_est: torch.Tensor, t_gt: torch.Tensor) -> torch.Tensor:

@@ -29,7 +29,10 @@ def test_prior_refinement_on_the_bundle_samples(tmp_path, capsys):
     confidence = figures["confidence"]
     split = confidence["by_converged"]
     assert split["converged"]["frames"] + split["not_converged"]["frames"] == 7
-    assert all(-1 <= v <= 1 for v in confidence["rank_correlation"].values() if not np.isnan(v))
+    assert all(v is None or -1 <= v <= 1 for v in confidence["rank_correlation"].values())
+    # The default bundle's steps keep the position (translation gain 0): every last step moves 0 m, no
+    # ranking exists, and the file says null (standard JSON), not NaN.
+    assert confidence["rank_correlation"]["last_step_m_vs_position_error"] is None and "NaN" not in out.read_text()
     assert "prior 0.5 m / 20.0 deg" in capsys.readouterr().out
 
 

@@ -73,6 +73,9 @@ def test_manifest_describes_the_run(pipeline_bundle, pipeline_run, pipeline_data
         assert spec.sha256 == file_sha256(pipeline_bundle / spec.file)
         model = onnx.load(str(pipeline_bundle / spec.file))
         assert {o.domain: o.version for o in model.opset_import}[""] == OPSET
+    for name in ("refine_step", "refine_unrolled"):
+        ops = {node.op_type for node in onnx.load(str(pipeline_bundle / manifest.graphs[name].file)).graph.node}
+        assert "Gelu" in ops and "Erf" not in ops, (name, sorted(ops))  # opset 20's one node, not the erf form
 
     for stage, file in (("apr", "apr.pt"), ("pae", "pae.pt"), ("rpr", "rpr.pt")):
         ckpt = load_checkpoint(pipeline_run / file)
