@@ -75,8 +75,8 @@ def _explain_iteration(results: Results) -> str:
             one_ms = one["stages"]["refine_step"]["p50_ms"]
             marginal = (fused_ms - one_ms) / (n - 1)
             text.append(f"A step inside the fused call adds about {marginal:.2f} ms ((fused - one refine_step "
-                        f"{one_ms:.2f} ms) / {n - 1}): that arithmetic and per-kernel dispatch (a few hundred small "
-                        f"kernels a step on 6 tokens) alone is {marginal / apr:.3f}x the APR, so fusing cannot bring "
+                        f"{one_ms:.2f} ms) / {n - 1}): that arithmetic and per-kernel dispatch (one small kernel "
+                        f"per operator of a step, most on 6-token tensors) alone is {marginal / apr:.3f}x the APR, so fusing cannot bring "
                         f"an iteration to the target; only fewer or cheaper kernels per step can.")
     elif "refine_step" in case["stages"]:
         sizes = bundle["graph_bytes"]

@@ -10,7 +10,10 @@ activations by s8 weights with an instruction whose 16-bit pair sums saturate; t
 of the EfficientNet backbone stay float32: dynamic quantization turns them into ConvInteger, which
 ran about twice as slow as the float convolutions on the CPU execution provider (measured while
 writing this module), and dynamic quantization leaves Gemm nodes alone. ``MatMulConstBOnly``
-keeps attention's activation-by-activation products in float32.
+keeps attention's activation-by-activation products in float32, and products by a constant of fewer than
+``MIN_QUANTIZED_WEIGHTS`` entries stay float32 too: the quaternion product's 16x4 sign table
+(``larpose.pose.HAMILTON``) quantized with its unit-quaternion operand doubled int8's median orientation
+deviation from float32 after one step on the test split (0.63 against 0.32 deg) and saves nothing.
 
 A bundle's refine_unrolled graph is not quantized itself (the quantizer gives each of its N copies of
 a weight its own int8 copy, and left most of them float32 when tried): it is chained anew from the
@@ -24,10 +27,12 @@ and CPUs without VNNI stop saturating.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
+import onnx
 from tqdm import tqdm
 
 from export.signature import graph_signature
@@ -51,6 +56,16 @@ QuantizeMode = Literal["int8"]
 QUANTIZE_MODES: tuple[str, ...] = ("int8",)
 # Integer products whose weight (input 1) and weight zero point (input 3) are initializers.
 _INTEGER_OPS = ("MatMulInteger", "ConvInteger")
+MIN_QUANTIZED_WEIGHTS = 1024
+"""MatMul nodes whose constant operand has fewer entries stay float32 (module docstring)."""
+
+
+def small_matmuls(model: onnx.ModelProto) -> list[str]:
+    """Names of the MatMul nodes of `model` whose constant second operand has fewer than
+    MIN_QUANTIZED_WEIGHTS entries."""
+    sizes = {init.name: math.prod(init.dims) for init in model.graph.initializer}
+    return [node.name for node in model.graph.node
+            if node.op_type == "MatMul" and sizes.get(node.input[1], MIN_QUANTIZED_WEIGHTS) < MIN_QUANTIZED_WEIGHTS]
 
 
 def quantize_graph(src: str | Path, dst: str | Path, mode: QuantizeMode = "int8") -> Path:
@@ -67,6 +82,7 @@ def quantize_graph(src: str | Path, dst: str | Path, mode: QuantizeMode = "int8"
             Path(src),
             Path(dst),
             op_types_to_quantize=["MatMul"],
+            nodes_to_exclude=small_matmuls(onnx.load(str(src))),
             per_channel=True,
             weight_type=QuantType.QUInt8,
             use_external_data_format=False,
@@ -131,7 +147,6 @@ def unsigned_weights_graph(src: str | Path, dst: str | Path) -> int:
     """Write `src` with its int8 integer-product weights as uint8 (q + 128, zero point + 128: the same
     values) to `dst`; returns how many weight tensors changed."""
     import numpy as np
-    import onnx
     from onnx import numpy_helper
 
     model = onnx.load(Path(src))

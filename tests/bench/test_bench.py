@@ -14,6 +14,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from bench import graphs_ab  # noqa: E402
 from bench.measure import BenchConfig, Loaded, _other_precision, main  # noqa: E402
 from bench.targets import TARGETS  # noqa: E402
 from export.quantize import quantize_bundle  # noqa: E402
@@ -21,6 +22,7 @@ from larpose.bundle import load_manifest  # noqa: E402
 from larpose.errors import BundleError  # noqa: E402
 from larpose.matching import KeyframeConfig, add_reference_views  # noqa: E402
 from larpose.cli import main as cli_main  # noqa: E402
+from service.settings import DEFAULT_BUNDLE_DIR  # noqa: E402
 
 TINY = BenchConfig(iterations=(0, 1, 3), repeats=3, warmup=1, eager_repeats=2, batch_sizes=(1, 2),
                    concurrencies=(1, 2), duration_s=0.3, max_requests=12, soak_s=0.5, progress=False)
@@ -273,3 +275,18 @@ def test_eager_pipeline_applies_the_bundles_translation_gain(pipeline_tokens_run
         served, _ = GraphSessions(bundle, manifest, threads=1).naive(image, 2)
     np.testing.assert_allclose(kept[:3], apr[:3], atol=1e-6)
     np.testing.assert_allclose(kept, served, atol=1e-3)
+
+
+def test_graphs_ab_times_every_graph_of_every_bundle(tmp_path, capsys):
+    copy = shutil.copytree(DEFAULT_BUNDLE_DIR, tmp_path / "copy")
+    out = tmp_path / "ab.json"
+    assert graphs_ab.main([str(DEFAULT_BUNDLE_DIR), str(copy), "--rounds", "3", "--out", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    assert list(figures["bundles"]) == [str(DEFAULT_BUNDLE_DIR), str(copy)] and figures["rounds"] == 3
+    for row in figures["bundles"].values():
+        assert row["bundle_id"] == load_manifest(DEFAULT_BUNDLE_DIR).bundle_id
+        assert set(row["graphs"]) == set(load_manifest(DEFAULT_BUNDLE_DIR).graphs)
+        assert all(0 < g["p50_ms"] <= g["p90_ms"] for g in row["graphs"].values())
+    assert "refine_unrolled" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="twice"):
+        graphs_ab.time_graphs([copy, copy / ".." / "copy"], rounds=1)

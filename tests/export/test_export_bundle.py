@@ -210,6 +210,9 @@ def test_quantized_bundle_loads_and_runs(pipeline_bundle, tmp_path):
         matmul_weights = [onnx.numpy_helper.to_array(initializers[node.input[1]])
                           for node in graph.node if node.op_type == "MatMulInteger" and node.input[1] in initializers]
         assert matmul_weights and all(w.dtype == np.uint8 for w in matmul_weights)
+        assert all(w.size >= quantize.MIN_QUANTIZED_WEIGHTS for w in matmul_weights)
+    # The quaternion product by its 16x4 sign table stays a float32 MatMul in the int8 refine step.
+    assert quantize.small_matmuls(onnx.load(str(out / int8.graphs["refine_step"].file)))
     # refine_unrolled is chained from the int8 refine_step: its weights are stored once, not per step.
     weights = {name: {init.name for init in onnx.load(str(out / int8.graphs[name].file)).graph.initializer}
                for name in ("refine_step", "refine_unrolled")}
