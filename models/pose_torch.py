@@ -30,7 +30,7 @@ def quat_multiply(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
     """Hamilton product q1 * q2, w first, not renormalised: one outer product and one matrix product
     (``larpose.pose.HAMILTON``), five graph nodes once exported."""
     outer = (q1.unsqueeze(-1) * q2.unsqueeze(-2)).flatten(-2)
-    return outer @ _HAMILTON_16x4.to(outer.dtype)
+    return outer @ _HAMILTON_16x4.to(outer)  # its dtype and device
 
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
