@@ -171,8 +171,7 @@ class PAERPR(nn.Module):
         The input q is normalised before encoding (the reference does so between iterations); the relative
         translation is applied scaled by ``translation_gain``.
         """
-        t_b3, q_b4 = pose_torch.split_pose(pose_b7)
-        pose_b7 = pose_torch.join_pose(t_b3, pose_torch.normalize_quat(q_b4))
+        pose_b7 = pose_torch.normalize_pose(pose_b7)
         rel_b7 = self.relative(z_x_img, z_q_img, pose_b7, scene_b, memory)
         return pose_torch.query_from_relative(pose_b7, rel_b7, self.translation_gain), rel_b7
 

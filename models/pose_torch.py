@@ -101,6 +101,13 @@ def orientation_error_deg(q_est: torch.Tensor, q_gt: torch.Tensor) -> torch.Tens
     return torch.rad2deg(2 * torch.acos(dot))
 
 
+def normalize_pose(pose: torch.Tensor) -> torch.Tensor:
+    """The 7-vector pose (..., 7) with its quaternion normalised (unit, w >= 0). Traceable, so unchecked
+    (the numpy original rejects non-finite values and zero quaternions)."""
+    t, q = split_pose(pose)
+    return join_pose(t, normalize_quat(q))
+
+
 def split_pose(pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(t (..., 3), q (..., 4)) of a 7-vector pose (..., 7)."""
     return pose[..., :3], pose[..., 3:]

@@ -30,11 +30,6 @@ from training.apr_cache import MEMORY_KEY
 from training.datasets import FrameImages, Split, inference_batches
 
 
-def _unit_pose(pose_b7: torch.Tensor) -> torch.Tensor:
-    t, q = pose_torch.split_pose(pose_b7)
-    return pose_torch.join_pose(t, pose_torch.normalize_quat(q))
-
-
 Evidence = tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]
 """What the refiner reads of a query image: z_x (B, d), z_q (B, d), memory (B, M, d) or None."""
 
@@ -68,7 +63,7 @@ def _localize_batch(apr: MSTransformer, rpr: PAERPR | None, img_b3hw: torch.Tens
     """localize_batch plus the query latents it refined with (None without refinement)."""
     out = apr(img_b3hw)
     scene = out.scene
-    pose = _unit_pose(out.pose)
+    pose = pose_torch.normalize_pose(out.pose)
     if rpr is None or iterations == 0:
         return [pose], scene, None
     latents = query_latents(apr, rpr, img_b3hw, scene)
@@ -101,7 +96,7 @@ def uses_cached_apr(rpr: PAERPR | None, apr_outputs: dict[str, np.ndarray] | Non
 def _cached_batch(rpr: PAERPR | None, apr_outputs: dict[str, np.ndarray], rows: np.ndarray, iterations: int):
     """_localize_batch from the frozen APR's cached outputs of these frames (no image is read)."""
     scene = torch.from_numpy(apr_outputs["scene_pred"][rows])
-    pose = _unit_pose(torch.from_numpy(apr_outputs["pose_pred"][rows]))
+    pose = pose_torch.normalize_pose(torch.from_numpy(apr_outputs["pose_pred"][rows]))
     if rpr is None or iterations == 0:
         return [pose], scene, None
     memory = torch.from_numpy(apr_outputs[MEMORY_KEY][rows]).float() if rpr.config.uses_memory else None
@@ -143,7 +138,7 @@ def localize_frames(apr: MSTransformer, rpr: PAERPR | None, images: FrameImages,
         if with_nearest:
             db_rows = retrieve_nearest(poses[0].double().numpy(), scene.numpy(), nearest_db)
             start = torch.from_numpy(nearest_db.poses[db_rows])
-            chain = [_unit_pose(start)] + refine_iterations(rpr, latents, start, scene, steps)
+            chain = [pose_torch.normalize_pose(start)] + refine_iterations(rpr, latents, start, scene, steps)
             for name, pose in zip(nearest_names, chain):
                 chunks[name].append(pose.double().numpy())
             chunks[NEAREST_ROW].append(db_rows)
@@ -180,7 +175,7 @@ def evaluate_pae(apr: MSTransformer, pae: PoseAutoEncoder, latents: dict[str, np
     estimate's quaternion is normalised first, as the refiner reads it (the reference passes the raw
     one, which a PAE distilled from unit ground-truth quaternions decodes tens of degrees off)."""
     pae.eval()
-    est = _unit_pose(torch.from_numpy(latents["pose_pred"]))
+    est = pose_torch.normalize_pose(torch.from_numpy(latents["pose_pred"]))
     scene_pred = torch.from_numpy(latents["scene_pred"])
     gt = torch.from_numpy(split.poses)
     scene_gt = torch.from_numpy(split.scene_ids)
@@ -191,7 +186,7 @@ def evaluate_pae(apr: MSTransformer, pae: PoseAutoEncoder, latents: dict[str, np
         for name, (pose, scene) in (("pae_from_apr_estimate", (est[rows], scene_pred[rows])),
                                     ("pae_from_ground_truth", (gt[rows], scene_gt[rows]))):
             z_x, z_q = pae(pose, scene)
-            decoded[name].append(_unit_pose(apr.forward_heads(z_x, z_q)).double().numpy())
+            decoded[name].append(pose_torch.normalize_pose(apr.forward_heads(z_x, z_q)).double().numpy())
             tx, tq = (torch.from_numpy(latents[k][rows]) for k in targets[name])
             mse[name] += float(((z_x - tx) ** 2).sum() + ((z_q - tq) ** 2).sum())
     metrics = score({k: np.concatenate(v) for k, v in decoded.items()}, split, scene_list)

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from models import pose_torch
 from models.losses import CameraPoseLoss
 from models.pose_autoencoder import PoseAutoEncoder
 from training.apr_cache import apr_latents
@@ -53,7 +54,9 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
         inputs, scenes = gt_pose, torch.from_numpy(train.scene_ids)
         target_x, target_q = cache["z_x_gt"], cache["z_q_gt"]
     else:
-        inputs, scenes = cache["pose_pred"], cache["scene_pred"]
+        # The estimate as the refiner and evaluate_pae read it, its quaternion normalised: the raw one's norm
+        # is whatever the APR heads learnt (a median of 24 for the 96-walk APR), not a rotation's.
+        inputs, scenes = pose_torch.normalize_pose(cache["pose_pred"]), cache["scene_pred"]
         target_x, target_q = cache["z_x_pred"], cache["z_q_pred"]
 
     def batches(epoch: int) -> list[np.ndarray]:

@@ -74,3 +74,9 @@ def test_float32_twin_is_close(batch):
     ref_t, ref_q = pose.relative_pose(t1, q1, t2, q2)
     np.testing.assert_allclose(t_rel.numpy(), ref_t, atol=1e-5)
     assert np.all(pose.orientation_error_deg(q_rel.numpy(), ref_q) < 0.05)
+
+
+def test_normalize_pose_agrees(batch):
+    t1, q1, _, _ = batch
+    raw = pose.join_pose(t1, q1 * np.r_[-3.0, -3.0, -3.0, -3.0])
+    np.testing.assert_allclose(pose_torch.normalize_pose(_t(raw)).numpy(), pose.normalize_pose(raw), atol=1e-12)

@@ -171,6 +171,30 @@ def test_pae_reading_of_the_reference_code_trains_on_apr_estimates(smoke_run, ti
     assert ckpt["train_config"]["stage"]["pae_input"] == "apr_estimate"
 
 
+def test_pae_trained_on_apr_estimates_reads_their_quaternion_normalised(smoke_run, tiny_dataset, tmp_path,
+                                                                        monkeypatch):
+    """The raw estimate's quaternion norm is whatever the APR heads learnt; the PAE trains on the unit
+    quaternion, as evaluate_pae and the refiner read it, so scaling the raw one trains the same PAE."""
+    profile = _variant(pae={"pae_input": "apr_estimate"})
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+    first = load_checkpoint(train_pae.main(profile, tiny_dataset, _run_with_parents(smoke_run, tmp_path / "a", "apr")),
+                            "pae")
+    original = train_pae.apr_latents
+
+    def scaled(*args, **kwargs):
+        latents = original(*args, **kwargs)
+        pose = latents["pose_pred"].copy()
+        pose[:, 3:] *= -25.0
+        return dict(latents, pose_pred=pose)
+
+    monkeypatch.setattr(train_pae, "apr_latents", scaled)
+    second = load_checkpoint(train_pae.main(profile, tiny_dataset, _run_with_parents(smoke_run, tmp_path / "b", "apr")),
+                             "pae")
+    for a, b in zip(first["metrics"]["train_history"], second["metrics"]["train_history"]):
+        assert b["latent_mse"] == pytest.approx(a["latent_mse"], rel=1e-4)
+
+
 def test_apr_trains_under_bfloat16_autocast_into_float32_weights(smoke_run, tiny_dataset, tmp_path):
     """``precision="bfloat16"``: the same seed and batches as the float32 smoke APR, but the forward's products
     in bfloat16, so the weights come out float32, near the float32 run's and not equal to them."""
