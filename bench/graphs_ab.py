@@ -25,16 +25,15 @@ from tqdm import tqdm
 from bench.machine import describe_machine
 from bench.report import write_or_print_json
 from export.unroll import check_inputs
-from larpose.bundle import load_manifest
+from larpose.bundle import BundleManifest, load_manifest
 from larpose.sessions import cpu_session
 
 WARMUP = 10
 """Untimed runs of each graph before the rounds."""
 
 
-def graph_inputs(bundle: Path, seed: int = 0) -> dict[str, dict[str, np.ndarray]]:
-    """Graph name -> feeds at batch 1 for every graph of `bundle` (see the module docstring)."""
-    manifest = load_manifest(bundle)
+def graph_inputs(manifest: BundleManifest, seed: int = 0) -> dict[str, dict[str, np.ndarray]]:
+    """Graph name -> feeds at batch 1 for every graph of a bundle's `manifest` (see the module docstring)."""
     rng = np.random.default_rng(seed)
     feeds = {}
     for name, spec in manifest.graphs.items():
@@ -50,9 +49,10 @@ def time_graphs(bundles: list[Path], rounds: int, threads: int = 1, seed: int = 
     """{"bundles": {dir: {"bundle_id", "graphs": {graph: {"p50_ms", "p90_ms"}}}}, "rounds", "threads"}."""
     if len({b.resolve() for b in bundles}) < len(bundles):
         raise ValueError(f"a bundle is named twice in {[str(b) for b in bundles]}")
-    feeds = graph_inputs(bundles[0], seed)
-    sessions = {(str(b), g): cpu_session(b / load_manifest(b).graphs[g].file, threads)
-                for b in bundles for g in feeds if g in load_manifest(b).graphs}
+    manifests = {b: load_manifest(b) for b in bundles}
+    feeds = graph_inputs(manifests[bundles[0]], seed)
+    sessions = {(str(b), g): cpu_session(b / manifests[b].graphs[g].file, threads)
+                for b in bundles for g in feeds if g in manifests[b].graphs}
     for (_, graph), session in sessions.items():
         for _ in range(WARMUP):
             session.run(None, feeds[graph])
@@ -69,7 +69,7 @@ def time_graphs(bundles: list[Path], rounds: int, threads: int = 1, seed: int = 
         graphs = {g: {"p50_ms": float(np.median(times[(str(b), g)])),
                       "p90_ms": float(np.quantile(times[(str(b), g)], 0.9))}
                   for g in feeds if (str(b), g) in times}
-        out["bundles"][str(b)] = {"bundle_id": load_manifest(b).bundle_id, "graphs": graphs}
+        out["bundles"][str(b)] = {"bundle_id": manifests[b].bundle_id, "graphs": graphs}
     return out
 
 

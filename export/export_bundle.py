@@ -201,9 +201,7 @@ def example_inputs(apr: MSTransformer, rpr: PAERPR, images_b3hw: torch.Tensor,
     with torch.no_grad():
         latents = apr.encode(images_b3hw)
         out = apr.decode(latents, scene_b)
-    t_b3, q_b4 = pose_torch.split_pose(out.pose)
-    pose_b7 = pose_torch.join_pose(t_b3, pose_torch.normalize_quat(q_b4))
-    refine = (out.latent_x, out.latent_q, pose_b7, scene_b)
+    refine = (out.latent_x, out.latent_q, pose_torch.normalize_pose(out.pose), scene_b)
     examples = {"apr": (images_b3hw,),
                 "refine_step": refine + (latents.memory,) if rpr.config.uses_memory else refine}
     if rpr.visual_encoder is not None:

@@ -34,8 +34,7 @@ class APRGraph(nn.Module):
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
         latents = self.apr.encode(image)
-        t_bs3, q_bs4 = pose_torch.split_pose(self.apr.pose_all(latents))
-        pose_all = pose_torch.join_pose(t_bs3, pose_torch.normalize_quat(q_bs4))
+        pose_all = pose_torch.normalize_pose(self.apr.pose_all(latents))
         out = (latents.scene_logp, pose_all, latents.latent_x_all, latents.latent_q_all)
         return out + (latents.memory,) if self.with_memory else out
 
