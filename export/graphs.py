@@ -13,6 +13,9 @@ Each wrapper's forward takes and returns plain tensors in the order of the bundl
   pose update). The output is not named "pose": ONNX forbids an output named like an input.
 - "tokens" mode: the APR graph also returns ``memory`` (B, M, d), its image tokens, and the refine
   step takes it as a fifth input.
+- The refine step is exported in ``models.pae_rpr.export_form``: the same function in fewer, larger
+  operators (the PAE as one MLP; the image tokens attended without projecting their keys and values,
+  so a step costs the same whether or not it is the first).
 """
 
 from __future__ import annotations
@@ -22,8 +25,7 @@ from torch import nn
 
 from models import pose_torch
 from models.ms_transformer import MSTransformer
-from models.pae_rpr import PAERPR
-
+from models.pae_rpr import PAERPR, export_form
 
 
 class APRGraph(nn.Module):
@@ -66,5 +68,5 @@ def build_graphs(apr: MSTransformer, rpr: PAERPR) -> dict[str, nn.Module]:
     graphs: dict[str, nn.Module] = {"apr": APRGraph(apr, with_memory=rpr.config.uses_memory)}
     if rpr.visual_encoder is not None:
         graphs["image_encoder"] = ImageEncoderGraph(rpr)
-    graphs["refine_step"] = RefineStepGraph(rpr)
+    graphs["refine_step"] = RefineStepGraph(export_form(rpr))
     return {name: module.eval() for name, module in graphs.items()}

@@ -47,6 +47,42 @@ class MultiHeadAttention(nn.Module):
         return self.out_proj(out.transpose(1, 2).reshape(b, n, h * dh))
 
 
+class AbsorbedAttention(nn.Module):
+    """A trained ``MultiHeadAttention`` with its key and value projections folded into the query and output
+    sides, for inference: per head, scores (q W_q^T + b_q) W_k k^T / sqrt(d_h) and outputs (P v) W_v^T W_o^T.
+
+    The same function up to rounding (the key bias adds the same amount to every score of a query, which the
+    softmax drops; the value bias passes through weights that sum to one), without projecting the keys and
+    values: cheaper when heads x queries are fewer than the keys, as in a refinement step (4 heads x 6 tokens
+    against 128 image tokens). Queries come out of ``query_key`` as (B, N * heads, d) with no transpose.
+    """
+
+    def __init__(self, attn: MultiHeadAttention):
+        super().__init__()
+        h, d = attn.nhead, attn.q_proj.in_features
+        dh = d // h
+        self.nhead = h
+        self.dropout = attn.dropout
+        self.query_key = nn.Linear(d, h * d)
+        self.value_out = nn.Linear(h * d, d)
+        with torch.no_grad():
+            w_q, w_k, w_v = (proj.weight.reshape(h, dh, d) for proj in (attn.q_proj, attn.k_proj, attn.v_proj))
+            scale = dh**-0.5
+            self.query_key.weight.copy_(torch.einsum("hei,hej->hji", w_q, w_k).reshape(h * d, d) * scale)
+            self.query_key.bias.copy_(torch.einsum("he,hej->hj", attn.q_proj.bias.reshape(h, dh), w_k).reshape(-1)
+                                      * scale)
+            w_o = attn.out_proj.weight.reshape(d, h, dh)
+            self.value_out.weight.copy_(torch.einsum("hej,ohe->ohj", w_v, w_o).reshape(d, h * d))
+            self.value_out.bias.copy_(attn.out_proj(attn.v_proj.bias))
+
+    def forward(self, query_bnd: torch.Tensor, key_bmd: torch.Tensor, value_bmd: torch.Tensor) -> torch.Tensor:
+        b, n, d = query_bnd.shape
+        queries = self.query_key(query_bnd).reshape(b, n * self.nhead, d)
+        weights = torch.softmax(queries @ key_bmd.transpose(-2, -1), dim=-1)
+        out = F.dropout(weights, self.dropout, self.training) @ value_bmd
+        return self.value_out(out.reshape(b, n, self.nhead * d))
+
+
 class FeedForward(nn.Sequential):
     """Linear d->ffn, GELU, dropout, Linear ffn->d."""
 
@@ -181,6 +217,15 @@ class TransformerDecoder(nn.Module):
         for i, layer in enumerate(self.layers):
             x = layer(x, memory_bnd, pos_bnd, query_pos_bqd, keep if i == len(self.layers) - 1 else None)
         return self.norm(x)
+
+
+def absorb_cross_attention(module: nn.Module) -> nn.Module:
+    """`module`, every ``TransformerDecoderLayer``'s cross-attention replaced by its ``AbsorbedAttention`` (in
+    place; for export, where the keys and values are image tokens and the queries a few)."""
+    for layer in module.modules():
+        if isinstance(layer, TransformerDecoderLayer) and isinstance(layer.cross_attn, MultiHeadAttention):
+            layer.cross_attn = AbsorbedAttention(layer.cross_attn)
+    return module
 
 
 def xavier_init_(module: nn.Module) -> None:

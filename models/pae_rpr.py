@@ -17,6 +17,7 @@ image with the APR and reused by every iteration.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Literal
 
@@ -24,9 +25,9 @@ import torch
 from torch import nn
 
 from models import pose_torch
-from models.layers import PoseRegressor, TransformerDecoder, TransformerEncoder
+from models.layers import PoseRegressor, TransformerDecoder, TransformerEncoder, absorb_cross_attention
 from models.ms_transformer import MSTransformer
-from models.pose_autoencoder import PoseAutoEncoder
+from models.pose_autoencoder import FusedPoseAutoEncoder, PoseAutoEncoder
 
 
 @dataclass(frozen=True)
@@ -208,3 +209,13 @@ def with_translation_gain(rpr: PAERPR, gain: float) -> PAERPR:
         raise ValueError(f"translation_gain must be in [0, 1], got {gain}")
     rpr.translation_gain = float(gain)
     return rpr
+
+
+def export_form(rpr: PAERPR) -> PAERPR:
+    """A copy of `rpr` whose refinement steps compute the same function in fewer, larger operators (the bundle's
+    refine graphs): the PAE as one MLP (``FusedPoseAutoEncoder``) and, in "tokens" mode, the cross-attention to
+    the image tokens without key and value projections (``AbsorbedAttention``)."""
+    fused = copy.deepcopy(rpr)
+    fused.pae = FusedPoseAutoEncoder(fused.pae)
+    absorb_cross_attention(fused.encoder)
+    return fused

@@ -80,3 +80,43 @@ class PoseAutoEncoder(nn.Module):
         z_x = self.x_encoder(torch.cat([enc_x, enc_s], dim=-1))
         z_q = self.q_encoder(torch.cat([enc_q, enc_s], dim=-1))
         return z_x, z_q
+
+
+class FusedPoseAutoEncoder(nn.Module):
+    """A trained ``PoseAutoEncoder`` as one MLP, for export: the same function in 21 ONNX nodes instead of 47.
+
+    [t, q, scene] is encoded once (columns slot-major, ``k * 8 + j`` for slot k of scalar j), the first layer
+    reads both branches' columns of it (``Linear(8 * slots, h_x + h_q)``, each branch's weights at its own
+    columns, zeros elsewhere) and the later layers hold the two branches side by side (``torch.block_diag``):
+    the zeros are exact, under per-channel int8 too. forward: as ``PoseAutoEncoder``.
+    """
+
+    def __init__(self, pae: PoseAutoEncoder):
+        super().__init__()
+        self.config = c = pae.config
+        slots = int(c.include_input) + 2 * c.num_freqs
+        scene = 7  # the scalar index of the scene in [t (3), q (4), scene]
+        x_cols = [k * 8 + j for k in range(slots) for j in range(3)] + [k * 8 + scene for k in range(slots)]
+        q_cols = [k * 8 + 3 + j for k in range(slots) for j in range(4)] + [k * 8 + scene for k in range(slots)]
+        x_linears = [m for m in pae.x_encoder if isinstance(m, nn.Linear)]
+        q_linears = [m for m in pae.q_encoder if isinstance(m, nn.Linear)]
+        layers: list[nn.Module] = []
+        with torch.no_grad():
+            for i, (lx, lq) in enumerate(zip(x_linears, q_linears)):
+                if i == 0:
+                    weight = lx.weight.new_zeros(lx.out_features + lq.out_features, 8 * slots)
+                    weight[:lx.out_features, x_cols] = lx.weight
+                    weight[lx.out_features:, q_cols] = lq.weight
+                else:
+                    weight = torch.block_diag(lx.weight, lq.weight)
+                fused = nn.Linear(weight.shape[1], weight.shape[0])
+                fused.weight.copy_(weight)
+                fused.bias.copy_(torch.cat([lx.bias, lq.bias]))
+                layers += [fused, nn.ReLU()]
+        self.mlp = nn.Sequential(*layers[:-1])
+
+    def forward(self, pose_b7: torch.Tensor, scene_b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        c = self.config
+        values_b8 = torch.cat([pose_b7, scene_b.to(pose_b7.dtype).reshape(-1, 1)], dim=-1)
+        z_b2d = self.mlp(positional_encoding(values_b8, c.num_freqs, c.include_input))
+        return z_b2d[:, :c.d_model], z_b2d[:, c.d_model:]

@@ -283,3 +283,21 @@ def test_unsigned_weights_keeps_the_model_of_an_int8_weight_bundle(pipeline_bund
         assert pos_m[0] < 0.1 and rot_deg[0] < 2.0
     with pytest.raises(BundleError, match="is not quantized"):
         unsigned_weights_bundle(pipeline_bundle, tmp_path / "from-float32")
+
+
+def test_tokens_refine_graphs_never_project_the_image_tokens(pipeline_tokens_bundle):
+    """The refine graphs attend to the 'memory' input without multiplying it by a weight (export_form): no
+    MatMul or Gemm takes the image tokens (or a reshape or transpose of them) and an initializer; the APR
+    graph that produces them is exported as trained."""
+    manifest = load_manifest(pipeline_tokens_bundle)
+    for name in ("refine_step", "refine_unrolled"):
+        graph = onnx.load(str(pipeline_tokens_bundle / manifest.graphs[name].file)).graph
+        weights = {init.name for init in graph.initializer}
+        reach, products = {"memory"}, []
+        for node in graph.node:  # topological order: follow the tokens through layout-only nodes
+            if node.input and node.input[0] in reach and node.op_type in ("Reshape", "Transpose", "Identity"):
+                reach.update(node.output)
+            if node.op_type in ("MatMul", "Gemm") and set(node.input) & reach:
+                products.append(node)
+        assert products, name  # the tokens are read (scores and weighted sums)
+        assert not [n.name for n in products if set(n.input) & weights], name

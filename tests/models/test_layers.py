@@ -6,12 +6,15 @@ torch = pytest.importorskip("torch")
 from torch import nn  # noqa: E402
 
 from models.layers import (  # noqa: E402
+    AbsorbedAttention,
+    MultiHeadAttention,
     PoseRegressor,
     PositionEmbeddingLearned,
     TransformerDecoder,
     TransformerDecoderLayer,
     TransformerEncoder,
     TransformerEncoderLayer,
+    absorb_cross_attention,
 )
 
 D, H, FFN = 32, 4, 64
@@ -108,3 +111,30 @@ def test_pose_regressor_gelu_mlp():
     expected = head.fc_o(torch.nn.functional.gelu(head.fc_h(x)))
     torch.testing.assert_close(head(x), expected)
     assert head(x).shape == (4, 3)
+
+
+def test_absorbed_attention_is_the_same_function():
+    """Keys and values that differ (positions on the keys), non-zero biases everywhere: the absorbed form
+    equals the projected one, and a wrong fold (e.g. of the value bias) would show."""
+    torch.manual_seed(0)
+    attn = MultiHeadAttention(D, H, dropout=0.0).eval()
+    for proj in (attn.q_proj, attn.k_proj, attn.v_proj, attn.out_proj):
+        nn.init.normal_(proj.bias)
+    absorbed = AbsorbedAttention(attn).eval()
+    query, key, value = torch.randn(2, 3, D), torch.randn(2, 9, D), torch.randn(2, 9, D)
+    with torch.no_grad():
+        torch.testing.assert_close(absorbed(query, key, value), attn(query, key, value), atol=1e-5, rtol=1e-5)
+    assert absorbed.query_key.weight.shape == (H * D, D) and absorbed.value_out.weight.shape == (D, H * D)
+
+
+@pytest.mark.parametrize("norm_first", [False, True])
+def test_absorb_cross_attention_keeps_the_decoder_output(norm_first):
+    torch.manual_seed(0)
+    decoder = TransformerDecoder(D, H, 2, FFN, dropout=0.0, norm_first=norm_first).eval()
+    x, pos, memory, memory_pos = torch.randn(3, 6, D), torch.randn(3, 6, D), torch.randn(3, 9, D), torch.randn(3, 9, D)
+    with torch.no_grad():
+        expected = decoder(x, memory, memory_pos, pos, keep=2)
+        absorb_cross_attention(decoder)
+        torch.testing.assert_close(decoder(x, memory, memory_pos, pos, keep=2), expected, atol=1e-5, rtol=1e-5)
+    assert all(isinstance(layer.cross_attn, AbsorbedAttention) for layer in decoder.layers)
+    assert all(isinstance(layer.self_attn, MultiHeadAttention) for layer in decoder.layers)

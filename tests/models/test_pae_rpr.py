@@ -10,8 +10,9 @@ torch = pytest.importorskip("torch")
 from larpose import pose as np_pose  # noqa: E402
 from models import pose_torch  # noqa: E402
 from models.ms_transformer import MSTransformer  # noqa: E402
-from models.pae_rpr import PAERPR, PAERPRConfig, with_translation_gain  # noqa: E402
-from models.pose_autoencoder import PAEConfig, PoseAutoEncoder  # noqa: E402
+from models.layers import AbsorbedAttention  # noqa: E402
+from models.pae_rpr import PAERPR, PAERPRConfig, export_form, with_translation_gain  # noqa: E402
+from models.pose_autoencoder import FusedPoseAutoEncoder, PAEConfig, PoseAutoEncoder  # noqa: E402
 from tests.models.conftest import NUM_SCENES  # noqa: E402
 
 
@@ -172,3 +173,19 @@ def test_translation_residual_starts_halfway_between_the_encoded_pose_and_the_ap
     rel[:, :3].sum().backward()
     assert rpr.offset_gate.weight.grad is not None and rpr.offset_embed.weight.grad is not None
     assert all(p.grad is None for p in rpr.apr_head_x.parameters())
+
+
+@pytest.mark.parametrize("mode", ["shared", "tokens"])
+def test_export_form_refines_as_the_trained_rpr_and_leaves_it_untouched(mode):
+    rpr = with_translation_gain(_rpr(visual_encoder=mode), 0.5)
+    z_x, z_q, pose, scene = _inputs(b=4, seed=5)
+    memory = torch.randn(4, 10, 256, generator=torch.Generator().manual_seed(6)) if mode == "tokens" else None
+    fused = export_form(rpr).eval()
+    with torch.no_grad():
+        for got, want in zip(fused.refine_step_with_relative(z_x, z_q, pose, scene, memory),
+                             rpr.refine_step_with_relative(z_x, z_q, pose, scene, memory)):
+            torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
+    assert isinstance(fused.pae, FusedPoseAutoEncoder) and type(rpr.pae) is PoseAutoEncoder
+    if mode == "tokens":
+        assert all(isinstance(layer.cross_attn, AbsorbedAttention) for layer in fused.encoder.layers)
+        assert not any(isinstance(m, AbsorbedAttention) for m in rpr.modules())

@@ -6,7 +6,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from models.pose_autoencoder import PAEConfig, PoseAutoEncoder, encoded_dim, positional_encoding  # noqa: E402
+from models.pose_autoencoder import (  # noqa: E402
+    FusedPoseAutoEncoder,
+    PAEConfig,
+    PoseAutoEncoder,
+    encoded_dim,
+    positional_encoding,
+)
 
 
 def test_encoding_dims_39_52_13():
@@ -54,3 +60,18 @@ def test_xavier_weights():
     w = PoseAutoEncoder(PAEConfig(num_scenes=3)).x_encoder[6].weight.detach()
     bound = math.sqrt(6.0 / (256 + 256))
     assert float(w.abs().max()) <= bound and float(w.abs().max()) > 0.95 * bound
+
+
+@pytest.mark.parametrize("num_freqs,include_input", [(6, True), (4, False)])
+def test_fused_pae_is_the_same_function_in_one_mlp(num_freqs, include_input):
+    torch.manual_seed(0)
+    pae = PoseAutoEncoder(PAEConfig(num_scenes=5, num_freqs=num_freqs, include_input=include_input)).eval()
+    for m in pae.modules():
+        if isinstance(m, torch.nn.Linear):
+            torch.nn.init.normal_(m.bias)
+    fused = FusedPoseAutoEncoder(pae).eval()
+    pose, scene = torch.randn(6, 7), torch.tensor([0, 4, 2, 1, 3, 4])
+    with torch.no_grad():
+        for got, want in zip(fused(pose, scene), pae(pose, scene)):
+            torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    assert sum(isinstance(m, torch.nn.Linear) for m in fused.modules()) == 4  # both branches' 8 as 4
