@@ -142,11 +142,14 @@ def onnx_figures(bundle_dir: Path, threads: int, repeats: int, warmup: int) -> d
 def main(run_dir: str | Path, data_dir: str | Path, out_json: str | Path, *, profile: Profile,
          bundle: Path | None = None, bundle_out: Path | None = None, overwrite: bool = False,
          repeats: int = 50, warmup: int = 5) -> Path:
-    """Measure RUN_DIR into `out_json` (kept if it describes these very checkpoints); returns its path."""
+    """Measure RUN_DIR into `out_json` (kept if it describes these very checkpoints and, when `bundle` is
+    given, that bundle); returns its path."""
     run_dir, data_dir, out_json = Path(run_dir), Path(data_dir), Path(out_json)
     checkpoints = {name: file_sha256(run_dir / name) for name in CHECKPOINTS}
     if out_json.is_file() and not overwrite:
-        if read_json(out_json).get("checkpoints") == checkpoints:
+        kept = read_json(out_json)
+        same_bundle = bundle is None or kept.get("onnx", {}).get("bundle_id") == load_manifest(bundle).bundle_id
+        if kept.get("checkpoints") == checkpoints and same_bundle:
             log.info("runtime: %s is up to date, skipping", out_json)
             return out_json
     result: dict[str, Any] = {"run_dir": str(run_dir), "checkpoints": checkpoints, "cpus": os.cpu_count(),

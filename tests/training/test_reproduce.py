@@ -17,6 +17,7 @@ torch = pytest.importorskip("torch")
 from larpose.cli import build_parser  # noqa: E402
 from larpose.cli import main as cli_main  # noqa: E402
 from larpose.report import figures, reproduction  # noqa: E402
+from larpose.bundle import load_manifest  # noqa: E402
 from training import experiments_cli, reproduce, runtime  # noqa: E402
 from training.checkpoint import dataset_info, load_checkpoint  # noqa: E402
 from training.profiles import CPU, SMOKE, replace_path  # noqa: E402
@@ -199,6 +200,22 @@ def test_runtime_counts_parameters_and_times_torch(reproduced, tiny_dataset, tmp
     mtime = path.stat().st_mtime_ns
     runtime.main(run_dir, tiny_dataset, path, profile=SMOKE, repeats=3, warmup=1)
     assert path.stat().st_mtime_ns == mtime  # same checkpoints: kept
+
+
+def test_runtime_measures_again_for_another_bundle(reproduced, tiny_dataset, pipeline_bundle, tmp_path):
+    """Kept only while it describes the given bundle too: a rebuilt bundle (another bundle_id) of the
+    same checkpoints is timed again."""
+    run_dir = reproduced[0] / "runs" / reproduce.BASE
+    path = runtime.main(run_dir, tiny_dataset, tmp_path / "runtime.json", profile=SMOKE, bundle=pipeline_bundle,
+                        repeats=2, warmup=1)
+    figures = json.loads(path.read_text())
+    assert figures["onnx"]["bundle_id"] == load_manifest(pipeline_bundle).bundle_id
+    path.write_text(json.dumps(figures | {"onnx": figures["onnx"] | {"bundle_id": "larpose-000000000000"}}))
+    runtime.main(run_dir, tiny_dataset, path, profile=SMOKE, bundle=pipeline_bundle, repeats=2, warmup=1)
+    assert json.loads(path.read_text())["onnx"]["bundle_id"] == load_manifest(pipeline_bundle).bundle_id
+    mtime = path.stat().st_mtime_ns
+    runtime.main(run_dir, tiny_dataset, path, profile=SMOKE, bundle=pipeline_bundle, repeats=2, warmup=1)
+    assert path.stat().st_mtime_ns == mtime
 
 
 def test_report_only_rewrites_the_report_without_training(reproduced, tmp_path):
