@@ -4,7 +4,8 @@ DETR-style layers (batch first, (B, N, D)); differences from ``torch.nn.Transfor
 - optional positions are added to queries and keys, never to values (``pos`` on memory, ``query_pos`` on targets);
 - one ``norm_first`` flag picks pre-norm (MS-Transformer) or post-norm (the reference RPR, stock PyTorch layer);
 - attention is written out (scaled scores, softmax, dropout, weighted sum), so eval and export trace the same ops;
-  ``scaled_dot_product_attention`` trains no faster here and exports a dozen shape nodes around its key transpose.
+  ``scaled_dot_product_attention`` trains no faster here and exports a dozen shape nodes around its key transpose;
+- ``AbsorbedAttention`` is a trained attention's inference form without key and value projections (export).
 """
 
 from __future__ import annotations
