@@ -4,14 +4,17 @@ Two dataset hashes, for two jobs:
 
 - ``dataset_files_hash``: every file of a rendered folder (``synth.json``'s ``dataset_hash``), to
   check that a re-render is byte-identical; reading it means reading the whole dataset.
-- ``dataset_labels_hash``: the scene list, intrinsics and label CSVs only (a checkpoint's and a
-  bundle manifest's ``dataset.hash``), to check that a run is evaluated or exported on the frames
-  and labels it was trained on; cheap enough to check on every load.
+- ``dataset_labels_hash``: the scene list, intrinsics and label CSVs only, their numbers to six
+  decimals (a checkpoint's and a bundle manifest's ``dataset.hash``), to check that a run is
+  evaluated or exported on the frames and labels it was trained on, also where the dataset was
+  rendered on another machine; cheap enough to check on every load.
 """
 
 from __future__ import annotations
 
+import csv
 import hashlib
+import io
 import platform
 from collections.abc import Iterable
 from datetime import datetime, timezone
@@ -52,18 +55,47 @@ def dataset_files_hash(root: str | Path, exclude: Iterable[str] = ()) -> str:
 
 
 def dataset_labels_hash(data_dir: str | Path) -> str:
-    """sha256 over the dataset's scene list, intrinsics and label CSVs (``LABEL_FILES``, those present).
+    """sha256 over the dataset's scene list, intrinsics and label CSVs (``LABEL_FILES``, those present),
+    each CSV read as ``canonical_csv``.
 
     The labels hold every image path and pose, so two folders with the same hash hold the same
-    frames and labels; image pixels are not hashed (that would read the whole dataset).
+    frames and labels to ``LABEL_DECIMALS`` decimals; image pixels are not hashed (that would read
+    the whole dataset).
     """
     data_dir = Path(data_dir)
     digest = hashlib.sha256()
     for name in LABEL_FILES:
         path = data_dir / name
         if path.is_file():
-            digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+            content = canonical_csv(path.read_text()) if path.suffix == ".csv" else path.read_bytes()
+            digest.update(name.encode() + b"\0" + content + b"\0")
     return digest.hexdigest()
+
+
+LABEL_DECIMALS = 6
+"""Decimals of the numbers ``dataset_labels_hash`` compares: 1 um in position, 1e-6 in a quaternion
+component. Renders of one benchmark on different CPU kinds differ by up to 2e-15 in a pose (numpy's
+float64 kernels depend on the CPU's vector extensions); the chance that such a difference crosses a
+rounding boundary at six decimals anywhere in a 27,000-frame dataset is under 1e-4."""
+
+
+def canonical_csv(text: str) -> bytes:
+    """`text`'s rows with every field that parses as a number written with ``LABEL_DECIMALS``
+    decimals (no negative zero), the other fields as they are, one row per line."""
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    for row in csv.reader(io.StringIO(text)):
+        writer.writerow([_canonical_number(field) for field in row])
+    return out.getvalue().encode()
+
+
+def _canonical_number(field: str) -> str:
+    try:
+        value = float(field)
+    except ValueError:
+        return field
+    text = f"{value:.{LABEL_DECIMALS}f}"
+    return text[1:] if text.startswith("-") and float(text) == 0.0 else text
 
 
 def package_versions(packages: Iterable[str]) -> dict[str, str]:
