@@ -65,6 +65,15 @@ def torch_threads(n: int) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
+def autocast_dtype(precision: str) -> torch.dtype:
+    """The dtype a stage's ``precision`` trains its forward in: "auto" is bfloat16 only where the CPU computes
+    it natively (AVX512-BF16 or AMX tiles), since elsewhere torch emulates it many times slower."""
+    if precision == "auto":
+        native = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+        return torch.bfloat16 if native else torch.float32
+    return {"float32": torch.float32, "bfloat16": torch.bfloat16}[precision]
+
+
 def epoch_torch_seed(seed: int, epoch: int) -> int:
     return int(np.random.SeedSequence([seed, epoch, 7]).generate_state(1, dtype=np.uint64)[0])
 

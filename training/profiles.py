@@ -8,7 +8,7 @@ every checkpoint as ``train_config``.
   minute (the tests use it).
 - ``cpu``: the default bundle's recipe, for its data (the rendered benchmark's 7 scenes x 32
   training walks plus 64 more a scene, 21,504 frames at 320x240) on two cores with ``--nproc 2``
-  (about 84 min, 63 % of it the APR's bfloat16 steps; one process takes about 1.4x as long).
+  (about 84 min with bfloat16 steps on a CPU that has them, 86 in float32; one process takes about 1.4x as long).
 - ``paper``: the paper's recipe (224 crop from 256, 6/6 layers, batch 8, Adam 1e-4 eps 1e-10
   wd 1e-4, StepLR 10/0.1, 30 epochs; RPR 2 layers on CamNet pairs, its own fine-tuned MS-Transformer).
 """
@@ -53,7 +53,9 @@ class APRStage:
     orientation map and the position map (Lite0 stages 3-4, /16), which are trained on the cached
     orientation maps. Frozen batch-norm statistics throughout. rot_pool: MSTransformerConfig.rot_pool.
     precision: "bfloat16" runs the training forward under CPU autocast (matrix products and convolutions in
-    bfloat16, the loss and the weights in float32); evaluation and export stay float32."""
+    bfloat16, the loss and the weights in float32); "auto" is "bfloat16" on a CPU that computes it natively
+    (AVX512-BF16 or AMX; ``training.loop.autocast_dtype``) and "float32" elsewhere, where bfloat16 is emulated
+    and an APR step took 13x as long; evaluation and export stay float32."""
 
     optim: OptimConfig = OptimConfig()
     layers: int = 6  # encoder and decoder layers of both branches
@@ -65,13 +67,13 @@ class APRStage:
     s_x: float = 0.0
     s_q: float = -3.0
     scene_loss_weight: float = 1.0
-    precision: Literal["float32", "bfloat16"] = "float32"
+    precision: Literal["float32", "bfloat16", "auto"] = "float32"
 
     def __post_init__(self) -> None:
         if self.backbone not in ("finetune", "frozen", "tune_last"):
             raise ValueError(f"backbone must be 'finetune', 'frozen' or 'tune_last', got {self.backbone!r}")
-        if self.precision not in ("float32", "bfloat16"):
-            raise ValueError(f"precision must be 'float32' or 'bfloat16', got {self.precision!r}")
+        if self.precision not in ("float32", "bfloat16", "auto"):
+            raise ValueError(f"precision must be 'float32', 'bfloat16' or 'auto', got {self.precision!r}")
         if self.feature_views < 1 or self.rot_pool < 1:
             raise ValueError("feature_views and rot_pool must be at least 1")
 
@@ -224,10 +226,11 @@ CPU = Profile(
     # Batch 32 at lr 3e-4 (half the steps; each --nproc 2 rank's share 16 instead of 8) trains in 86 min where
     # batch 16 at 2e-4 took 105 (`train all --nproc 2`, one run each) and lands within the two batch-16 seeds'
     # spread: 0.306 m / 10.06 deg against 0.308 / 9.75 and 0.320 / 9.99 (reports/recipe-variants.md, "Batch 32").
-    # bfloat16 autocast: epochs of 382-402 s against float32's 391-496 s (the APR 52.9 against 59.2 min), on the
-    # same validation walks 0.311 m / 9.65 deg against 0.306 / 10.06 (reports/recipe-variants.md, "bfloat16").
+    # bfloat16 autocast where the CPU has it: epochs of 382-402 s against float32's 391-496 s (the APR 52.9 against
+    # 59.2 min), on the same validation walks 0.311 m / 9.65 deg against 0.306 / 10.06 (reports/recipe-variants.md,
+    # "bfloat16"); on an AMD EPYC without AVX512-BF16 a step took 7.7 s against 0.6 (emulated), so "auto".
     apr=APRStage(optim=OptimConfig(batch_size=32, epochs=8, lr=3e-4, lr_step_epochs=6), layers=2,
-                 backbone="tune_last", feature_views=4, rot_pool=2, precision="bfloat16"),
+                 backbone="tune_last", feature_views=4, rot_pool=2, precision="auto"),
     pae=PAEStage(optim=OptimConfig(batch_size=64, epochs=20, lr=1e-3, lr_step_epochs=15)),
     # RPR on cached latents: 91 ms per step of 64 with one thread, 6 x 400 steps ~ 3.6 min; CamNet pairs of the
     # 7000 frames (198k pairs) ~ 1.6 min; its test pass (APR + refinement) ~ 2-4 min.

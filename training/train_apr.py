@@ -23,7 +23,7 @@ from training.apr_cache import shared_apr_latents, write_apr_latents
 from training.datasets import FrameImages, epoch_batches, load_dataset
 from training.evaluate import headline, score
 from training.feature_cache import backbone_features, batch_maps, epoch_views
-from training.loop import finish_stage, frozen, run_epochs, run_stage, stage_header, train_config
+from training.loop import autocast_dtype, finish_stage, frozen, run_epochs, run_stage, stage_header, train_config
 from training.profiles import Profile
 
 log = logging.getLogger(__name__)
@@ -75,8 +75,10 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
             batch.update(model.backbone.features_from(config.feature_rot, batch[config.feature_rot], (config.feature_t,)))
         return model.decode(model.encode_maps(batch), scenes[rows])
 
+    forward_dtype = autocast_dtype(stage.precision)
+
     def step(rows: np.ndarray, epoch: int) -> dict[str, torch.Tensor]:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=stage.precision == "bfloat16"):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=forward_dtype == torch.bfloat16):
             out = forward(rows, epoch)
         pose_loss, l_x, l_q = loss(out.pose.float(), poses[rows])
         nll = scene_nll_loss(out.scene_logp.float(), scenes[rows])
@@ -100,7 +102,7 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
                                  with_memory=profile.rpr.model.uses_memory)  # what a "tokens" RPR reads
     t, q = latents["pose_pred"][:, :3], normalize_quat(latents["pose_pred"][:, 3:].astype(np.float64))
     estimates = {"apr": np.concatenate([t, q], axis=-1).astype(np.float64), "scene": latents["scene_pred"]}
-    metrics = {"test": score(estimates, test, scene_list)}
+    metrics = {"test": score(estimates, test, scene_list), "forward_dtype": str(forward_dtype).removeprefix("torch.")}
     log.info("apr test: mean of medians %.3f m, %.2f deg", *headline(metrics["test"])["apr"])
     final = finish_stage(run_dir, NAME, result, metrics, time.perf_counter() - start)
     write_apr_latents(run_dir, "test", test, profile, latents)  # the PAE stage evaluates on these

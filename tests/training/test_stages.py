@@ -21,6 +21,7 @@ from larpose.provenance import dataset_labels_hash  # noqa: E402
 from training.checkpoint import REQUIRED_KEYS, load_checkpoint, load_model  # noqa: E402
 from training.datasets import load_dataset  # noqa: E402
 from training.evaluate import evaluate_pae  # noqa: E402
+from training.loop import autocast_dtype  # noqa: E402
 from training.profiles import SMOKE  # noqa: E402
 from training.apr_cache import apr_latents  # noqa: E402
 from tests.training.conftest import build_dataset  # noqa: E402
@@ -207,6 +208,26 @@ def test_apr_trains_under_bfloat16_autocast_into_float32_weights(smoke_run, tiny
     assert trained and all(ckpt["state_dict"][k].dtype == torch.float32 for k in trained)
     first = reference[trained[0]]
     assert (ckpt["state_dict"][trained[0]] - first).abs().max() < 0.1 * first.abs().max() + 1e-3
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_auto_precision_is_bfloat16_only_where_the_cpu_computes_it(monkeypatch, native):
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: native)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    assert autocast_dtype("auto") == (torch.bfloat16 if native else torch.float32)
+    assert autocast_dtype("bfloat16") == torch.bfloat16 and autocast_dtype("float32") == torch.float32
+
+
+def test_auto_precision_without_native_bfloat16_trains_the_float32_apr(smoke_run, tiny_dataset, tmp_path, monkeypatch):
+    """The same weights to the bit as the float32 smoke APR, and the checkpoint says which dtype it trained in."""
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    run = _run_with_parents(smoke_run, tmp_path)
+    ckpt = load_checkpoint(train_apr.main(_variant(apr={"precision": "auto"}), tiny_dataset, run), "apr")
+    reference = load_checkpoint(smoke_run / "apr.pt", "apr")
+    assert ckpt["train_config"]["stage"]["precision"] == "auto"
+    assert ckpt["metrics"]["forward_dtype"] == reference["metrics"]["forward_dtype"] == "float32"
+    assert all(torch.equal(v, reference["state_dict"][k]) for k, v in ckpt["state_dict"].items())
 
 
 def test_rpr_paper_mode_fine_tunes_its_own_visual_encoder_on_perturbed_pairs(smoke_run, tiny_dataset, tmp_path):
