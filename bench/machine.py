@@ -5,20 +5,11 @@ from __future__ import annotations
 import importlib.metadata
 import os
 import platform
-from pathlib import Path
 from typing import Any
 
 import psutil
 
-
-def cpu_model() -> str:
-    """The CPU's marketing name (Linux /proc/cpuinfo "model name"), else platform.processor()."""
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.is_file():
-        for line in cpuinfo.read_text(errors="replace").splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
+from larpose.provenance import cpu_model
 
 
 def package_version(name: str) -> str | None:

@@ -98,6 +98,16 @@ def _canonical_number(field: str) -> str:
     return text[1:] if text.startswith("-") and float(text) == 0.0 else text
 
 
+def cpu_model() -> str:
+    """The CPU's marketing name (Linux /proc/cpuinfo "model name"), else platform.processor()."""
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        for line in cpuinfo.read_text(errors="replace").splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
+
+
 def package_versions(packages: Iterable[str]) -> dict[str, str]:
     """{name: installed version} in the order given ("not installed" when absent); the name
     "python" gives the interpreter's version."""

@@ -43,7 +43,7 @@ from larpose.report.results import INVOCATIONS_NAME, RESULTS_NAME, RUNS_DIR, RUN
 from training import evaluate_run, runtime, train_apr, train_baselines, train_pae, train_rpr
 from training.checkpoint import dataset_info, versions
 from training.evaluate import headline
-from larpose.provenance import file_sha256, utc_now
+from larpose.provenance import cpu_model, file_sha256, utc_now
 from training.names import SELECTIONS
 from training.profiles import Profile, get_profile, replace_path
 
@@ -349,7 +349,7 @@ def main(data_dir: str | Path, out_dir: str | Path, *, profile: str = "cpu", onl
     invocation = {"command": command, "profile": profile, "seeds": seeds, "iterations": iterations,
                   "only": list(only) if only else None, "runs": list(runs) if runs else None, "experiments": [e.name for e in plan],
                   "dataset": dataset_overview(data_dir), "versions": versions(),
-                  "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                  "machine": {"platform": platform.platform(), "cpu_model": cpu_model(), "cpus": os.cpu_count(),
                               "torch_threads": base_profile.num_threads},
                   "started_utc": utc_now()}
     start = time.perf_counter()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import PurePath
 
 import numpy as np
@@ -46,18 +46,45 @@ def opening(results: Results, section: str, title: str, intro: str = "") -> tupl
     return (lines + missing(section) if result is None else lines), result
 
 
+def machine(invocation: dict) -> str:
+    m = invocation["machine"]
+    return ", ".join(filter(None, (m["platform"], m.get("cpu_model"), f"{m['cpus']} CPUs",
+                                   f"{m['torch_threads']} torch threads")))
+
+
+def by_invocation(invocations: list[dict], describe: Callable[[dict], str]) -> str:
+    """`describe` of the invocations; where they differ, each value with the invocations (1-based) it holds for."""
+    numbers: dict[str, list[int]] = {}
+    for i, invocation in enumerate(invocations, 1):
+        numbers.setdefault(describe(invocation), []).append(i)
+    if len(numbers) == 1:
+        return next(iter(numbers))
+    return "; ".join(f"{value} (invocations {spans(ids)})" for value, ids in numbers.items())
+
+
+def spans(numbers: list[int]) -> str:
+    """Ascending integers as runs: [1, 2, 3, 5] -> "1-3, 5"."""
+    runs: list[list[int]] = []
+    for n in numbers:
+        if runs and n == runs[-1][-1] + 1:
+            runs[-1].append(n)
+        else:
+            runs.append([n])
+    return ", ".join(str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in runs)
+
+
 def setup_section(results: Results) -> list[str]:
     lines = ["## Setup", ""]
     if results.invocations:
         last = results.invocations[-1]
         data = last["dataset"]
         lines += [
-            f"- Dataset: `{PurePath(data['dir']).name}`, labels hash `{data['hash']}`: {len(data['scenes'])} scenes "
-            f"({', '.join(data['scenes'])}), {data['train_frames']} training and {data['test_frames']} test frames.",
+            f"- Dataset: `{PurePath(data['dir']).name}`: {len(data['scenes'])} scenes ({', '.join(data['scenes'])}), "
+            f"{data['train_frames']} training and {data['test_frames']} test frames; labels hash "
+            + by_invocation(results.invocations, lambda inv: f"`{inv['dataset']['hash']}`") + ".",
             f"- Profile `{last['profile']}`, {last['iterations']} refinement iterations, "
             + (f"seeds 0..{last['seeds'] - 1}" if last["seeds"] > 1 else "seed 0") + " for Table 2.",
-            f"- Machine: {last['machine']['platform']}, {last['machine']['cpus']} CPUs, "
-            f"{last['machine']['torch_threads']} torch threads; versions "
+            "- Machine: " + by_invocation(results.invocations, machine) + "; versions "
             + ", ".join(f"{k} {v}" for k, v in last["versions"].items()) + ".",
             "",
             "Commands that produced these results (OUT/runs/invocations.json):",

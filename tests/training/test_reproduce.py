@@ -266,6 +266,24 @@ def test_report_computes_table2_spread_and_comparisons(tmp_path):
     assert (tmp_path / "figures" / "data_efficiency.png").is_file()
 
 
+def test_setup_names_each_dataset_hash_and_machine_with_the_invocations_that_recorded_it(tmp_path):
+    (tmp_path / "runs" / "frac100-s0").mkdir(parents=True)
+    (tmp_path / "runs" / "frac100-s0" / "results.json").write_text(json.dumps(
+        _hand_built_run("frac100-s0", [["table2", "1.0"]], (0.2, 8.0), (0.18, 7.0))))
+    dataset = {"dir": "/data/synth96", "hash": "old", "scenes": ["a"], "train_frames": 10, "test_frames": 5}
+    machine = {"platform": "Linux", "cpus": 2, "torch_threads": 1}
+    invocation = {"command": "larpose reproduce", "profile": "cpu", "seeds": 2, "iterations": 3, "dataset": dataset,
+                  "experiments": ["frac100-s0"],
+                  "versions": {"torch": "2.13.0"}, "machine": machine, "started_utc": "2026-12-01T00:00:00+00:00"}
+    history = [invocation, invocation, dict(invocation, dataset=dict(dataset, hash="new"),
+                                            machine=dict(machine, cpu_model="AMD EPYC"))]
+    (tmp_path / "runs" / "invocations.json").write_text(json.dumps(history))
+    text = reproduction.write_report(tmp_path).read_text()
+    assert "labels hash `old` (invocations 1-2); `new` (invocations 3)." in text
+    assert ("- Machine: Linux, 2 CPUs, 1 torch threads (invocations 1-2); Linux, AMD EPYC, 2 CPUs, 1 torch threads "
+            "(invocations 3); versions torch 2.13.0.") in text
+
+
 def test_cli_registers_eval_and_reproduce_without_importing_torch():
     parser = build_parser()
     args = parser.parse_args(["reproduce", "--data", "d", "--out", "o", "--only", "table2", "--only", "runtime"])
