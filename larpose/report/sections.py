@@ -59,7 +59,8 @@ def by_invocation(invocations: list[dict], describe: Callable[[dict], str]) -> s
         numbers.setdefault(describe(invocation), []).append(i)
     if len(numbers) == 1:
         return next(iter(numbers))
-    return "; ".join(f"{value} (invocations {spans(ids)})" for value, ids in numbers.items())
+    return "; ".join(f"{value} ({'invocations' if len(ids) > 1 else 'invocation'} {spans(ids)})"
+                     for value, ids in numbers.items())
 
 
 def spans(numbers: list[int]) -> str:

@@ -279,9 +279,9 @@ def test_setup_names_each_dataset_hash_and_machine_with_the_invocations_that_rec
                                             machine=dict(machine, cpu_model="AMD EPYC"))]
     (tmp_path / "runs" / "invocations.json").write_text(json.dumps(history))
     text = reproduction.write_report(tmp_path).read_text()
-    assert "labels hash `old` (invocations 1-2); `new` (invocations 3)." in text
+    assert "labels hash `old` (invocations 1-2); `new` (invocation 3)." in text
     assert ("- Machine: Linux, 2 CPUs, 1 torch threads (invocations 1-2); Linux, AMD EPYC, 2 CPUs, 1 torch threads "
-            "(invocations 3); versions torch 2.13.0.") in text
+            "(invocation 3); versions torch 2.13.0.") in text
 
 
 def test_cli_registers_eval_and_reproduce_without_importing_torch():
