@@ -228,7 +228,7 @@ CPU = Profile(
     # spread: 0.306 m / 10.06 deg against 0.308 / 9.75 and 0.320 / 9.99 (reports/recipe-variants.md, "Batch 32").
     # bfloat16 autocast where the CPU has it: epochs of 382-402 s against float32's 391-496 s (the APR 52.9 against
     # 59.2 min), on the same validation walks 0.311 m / 9.65 deg against 0.306 / 10.06 (reports/recipe-variants.md,
-    # "bfloat16"); on an AMD EPYC without AVX512-BF16 a step took 7.7 s against 0.6 (emulated), so "auto".
+    # "bfloat16"); on an AMD EPYC without AVX512-BF16 a step took 7.7 s against 0.73 in float32 (emulated), so "auto".
     apr=APRStage(optim=OptimConfig(batch_size=32, epochs=8, lr=3e-4, lr_step_epochs=6), layers=2,
                  backbone="tune_last", feature_views=4, rot_pool=2, precision="auto"),
     pae=PAEStage(optim=OptimConfig(batch_size=64, epochs=20, lr=1e-3, lr_step_epochs=15)),

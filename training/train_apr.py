@@ -78,7 +78,7 @@ def _train(profile: Profile, data_dir: Path, run_dir: Path, subset: float | None
     forward_dtype = autocast_dtype(stage.precision)
 
     def step(rows: np.ndarray, epoch: int) -> dict[str, torch.Tensor]:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=forward_dtype == torch.bfloat16):
+        with torch.autocast("cpu", dtype=forward_dtype, enabled=forward_dtype != torch.float32):
             out = forward(rows, epoch)
         pose_loss, l_x, l_q = loss(out.pose.float(), poses[rows])
         nll = scene_nll_loss(out.scene_logp.float(), scenes[rows])
